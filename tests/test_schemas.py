@@ -36,7 +36,9 @@ def test_registry_has_the_design_embodiments_with_their_dims():
     ids = [Embodiment.resolve(n).id for n in schemas.registered_embodiments()]
     assert len(set(ids)) == len(ids), "embodiment ids must be unique and stable"
     assert Embodiment.resolve("widowx_bridge").rate_hz == 5
-    assert all(Embodiment.resolve(n).k == 16 for n in schemas.registered_embodiments())
+    design = ("franka_fr3_joint", "widowx_bridge", "gr1_fourier", "human_hands_fourier", "video_only")
+    assert all(Embodiment.resolve(n).k == 16 for n in design)
+    assert Embodiment.resolve("dustbench_cartesian").k == Embodiment.resolve("dustbench_arm").k == 8
 
 
 def test_every_shipped_schema_is_valid_draft_2020_12():
