@@ -1,0 +1,87 @@
+"""One config for every variant: a few architecture dials (the preset) and the data's dimensions.
+
+A preset sets width, heads and depth; the data (the loader's dims) sets the token sizes.
+`paper` follows GR00T N1.5's action head (inner dim 1536 = 32 heads x 48, encoders' hidden 1024,
+32 embodiment slots, 32 future tokens for the baselines) with DUST's split of 16 layers into
+12 MMDiT + 4 per-stream DiT blocks, and the paper's streams (k = 16 actions, 64 vision tokens of
+a SigLIP-2 So400m tower, Eagle-2's 2048-wide condition).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+MODELS = ("dust", "groot_dit", "flare", "dit_decoupled", "mmdit_joint")
+
+
+@dataclass(frozen=True)
+class DustConfig:
+    # architecture (the preset)
+    width: int = 128
+    heads: int = 4
+    mmdit_layers: int = 6          # joint two-stream blocks (DUST); the baselines' DiT has mmdit + dit layers
+    dit_layers: int = 2            # per-stream blocks after the MMDiT stack
+    ff_mult: int = 4
+    hidden: int = 128              # hidden width of the per-embodiment state/action encoders and decoders
+    cond_layers: int = 0           # self-attention layers over the condition before the head (GR00T's vl_self_attention)
+    future_tokens: int = 16        # learnable future tokens of the GR00T-style DiT and FLARE
+    num_embodiments: int = 8       # slots of the category-specific layers; embodiment ids must be below it
+    # data dimensions
+    state_dim: int = 8
+    action_dim: int = 8
+    chunk: int = 8                 # k
+    vision_tokens: int = 16        # N_v, a square grid
+    vision_dim: int = 64           # D_v
+    cond_dim: int = 64             # D_c
+    # objective
+    lambda_wm: float = 1.0
+    lambda_align: float = 0.2      # FLARE's alignment weight
+    align_layer: int = -1          # FLARE: the DiT layer whose future-token activations are aligned; -1 = the middle
+    beta_s: float = 0.999
+
+    @property
+    def head_dim(self) -> int:
+        return self.width // self.heads
+
+    @property
+    def grid(self) -> int:
+        side = round(self.vision_tokens ** 0.5)
+        if side * side != self.vision_tokens:
+            raise ValueError(f"vision_tokens={self.vision_tokens}: the future-vision tokens must form a square grid")
+        return side
+
+    def __post_init__(self):
+        if self.width % self.heads:
+            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
+        self.grid  # noqa: B018 (validates)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DustConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown model config keys: {', '.join(unknown)}")
+        return cls(**d)
+
+    def with_data(self, **dims) -> "DustConfig":
+        return replace(self, **dims)
+
+
+PRESETS = {
+    "paper": DustConfig(width=1536, heads=32, mmdit_layers=12, dit_layers=4, hidden=1024, cond_layers=4,
+                        future_tokens=32, num_embodiments=32, state_dim=64, action_dim=32, chunk=16,
+                        vision_tokens=64, vision_dim=1152, cond_dim=2048),
+    "small": DustConfig(width=128, heads=4, mmdit_layers=6, dit_layers=2, hidden=128, future_tokens=16,
+                        num_embodiments=8),
+    "tiny": DustConfig(width=32, heads=2, mmdit_layers=2, dit_layers=1, hidden=32, future_tokens=4,
+                       num_embodiments=8, state_dim=4, action_dim=3, chunk=4, vision_tokens=4, vision_dim=8,
+                       cond_dim=12),
+}
+
+
+def preset(name: str, **overrides) -> DustConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
+    return replace(PRESETS[name], **overrides)

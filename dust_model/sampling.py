@@ -1,0 +1,66 @@
+"""Euler samplers. Every function returns the samples and the number of function evaluations (nfe).
+
+`dual` (DUST and the two-modality ablations), asynchronous joint sampling (paper, section 3.3):
+N_o = q N_A fine steps of 1/N_o; vision is updated at every fine step, actions at every q-th
+(when the fine step index is a multiple of q, i.e. when the action level equals the global time)
+with stride 1/N_A; the model always sees each modality's own current level. q = 1 is plain joint
+Euler; raising N_A with q = 1 is the synchronous scaling of the appendix. Modes:
+  joint        both modalities from noise (default)
+  zero_vision  vision stays noise at tau_o = 0; N_A evaluations for the actions
+  inverse      a given clean future (batch["future"]) held at tau_o = 1; actions denoised
+  forward      a given clean action chunk (batch["action"]) held at tau_A = 1; the future predicted
+`actions_only` is plain Euler on actions for the DiT baselines.
+"""
+from __future__ import annotations
+
+import torch
+
+MODES = ("joint", "zero_vision", "inverse", "forward")
+
+
+def _full(batch: dict, value: float) -> torch.Tensor:
+    return torch.full((batch["cond"].shape[0],), float(value), device=batch["cond"].device)
+
+
+def _noise(batch: dict, shape: tuple, generator) -> torch.Tensor:
+    b = batch["cond"].shape[0]
+    return torch.randn((b, *shape), generator=generator, device=batch["cond"].device)
+
+
+@torch.no_grad()
+def dual(model, batch: dict, steps: int = 4, q: int = 1, mode: str = "joint", generator=None) -> dict:
+    cfg = model.cfg
+    if mode not in MODES:
+        raise ValueError(f"unknown sampling mode {mode!r}; choose from {', '.join(MODES)}")
+    if steps < 1 or q < 1:
+        raise ValueError(f"steps (N_A) and q must be >= 1, got {steps} and {q}")
+    a = batch["action"].float() if mode == "forward" else _noise(batch, (cfg.chunk, cfg.action_dim), generator)
+    o = batch["future"].float() if mode == "inverse" else _noise(batch, (cfg.vision_tokens, cfg.vision_dim), generator)
+    n_o, nfe, updates = steps * q, 0, 0
+    if mode in ("zero_vision", "inverse"):
+        tau_o = _full(batch, 1.0 if mode == "inverse" else 0.0)
+        for i in range(steps):
+            v_a, _ = model.velocity(batch, a, _full(batch, i / steps), o, tau_o)
+            a, nfe, updates = a + v_a / steps, nfe + 1, updates + 1
+        return {"action": a, "future": o, "nfe": nfe, "action_updates": updates}
+    level = 0   # the actions' current level, in units of 1/N_A
+    for j in range(n_o):
+        tau_a = _full(batch, 1.0 if mode == "forward" else level / steps)
+        v_a, v_o = model.velocity(batch, a, tau_a, o, _full(batch, j / n_o))
+        nfe += 1
+        o = o + v_o / n_o
+        if mode == "joint" and j % q == 0:
+            a, level, updates = a + v_a / steps, level + 1, updates + 1
+    return {"action": a, "future": o, "nfe": nfe, "action_updates": updates}
+
+
+@torch.no_grad()
+def actions_only(model, batch: dict, steps: int = 4, generator=None) -> dict:
+    if steps < 1:
+        raise ValueError(f"steps (N_A) must be >= 1, got {steps}")
+    cfg = model.cfg
+    a = _noise(batch, (cfg.chunk, cfg.action_dim), generator)
+    for i in range(steps):
+        v_a, _ = model.velocity(batch, a, _full(batch, i / steps))
+        a = a + v_a / steps
+    return {"action": a, "future": None, "nfe": steps, "action_updates": steps}
