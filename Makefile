@@ -23,7 +23,7 @@ test: $(STAMP)
 	$(PY) -m pytest
 
 demo: $(STAMP)
-	$(PY) -m dustdata.demo
+	MUJOCO_GL=egl $(PY) -m pipelines.demo
 
 # Each benchmark prints one JSON object with its ratio against a same-run baseline (minutes each).
 bench: $(STAMP)

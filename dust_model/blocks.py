@@ -90,7 +90,7 @@ class Projections(nn.Module):
         self.q = nn.Linear(width, width)
         self.kv = nn.Linear(width, 2 * width) if kv else None
         self.q_norm = nn.RMSNorm(width // heads, eps=1e-6)
-        self.k_norm = nn.RMSNorm(width // heads, eps=1e-6)
+        self.k_norm = nn.RMSNorm(width // heads, eps=1e-6) if kv else None
         self.out = nn.Linear(width, width)
 
     def split(self, x: torch.Tensor) -> torch.Tensor:

@@ -351,7 +351,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# Verbs whose parsers live beside their code in `pipelines` (they import torch): argv goes through as is.
+DELEGATED = {"train": "pipelines.train", "eval": "pipelines.evaluate", "demo": "pipelines.demo"}
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in DELEGATED:
+        import importlib
+
+        return importlib.import_module(DELEGATED[argv[0]]).main(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="dustdata: %(levelname)s: %(message)s")

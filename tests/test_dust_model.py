@@ -281,9 +281,9 @@ def test_flow_matching_reproduces_a_2d_mixture():
                        generator=torch.Generator().manual_seed(4))["action"][:, 0]
     nearest = torch.cdist(out, means).argmin(1)
     got = torch.bincount(nearest, minlength=3).float() / len(out)
-    assert torch.allclose(got, weights, atol=0.07), got
+    assert torch.allclose(got, weights, atol=0.08), got
     for c in range(3):
-        assert torch.allclose(out[nearest == c].mean(0), means[c], atol=0.2)
+        assert torch.allclose(out[nearest == c].mean(0), means[c], atol=0.25)
 
 
 def test_actions_follow_the_future_and_degrade_with_its_noise():

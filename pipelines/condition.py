@@ -1,0 +1,117 @@
+"""The condition Phi_t: frozen frame tokens of every camera and the instruction's token states, as one sequence.
+
+Layout of `cond` [..., N_c, D_c], D_c = D_v + D_t + n_sources, n_sources = len(cameras) + 1:
+
+    tokens   [0, N_v)                     camera 0's current frame (grid x grid pooled tokens)
+             [N_v, 2 N_v) ...             camera 1, ... in the layout's camera order
+             [n_cams N_v, N_c)            the instruction's token states, N_c = n_cams N_v + max_text_tokens
+    channels [0, D_v)                     vision tokens (zero on text tokens)
+             [D_v, D_v + D_t)             text tokens (zero on vision tokens)
+             [D_v + D_t + i]              1 on tokens of source i (camera i, or the text: i = n_cams)
+
+The channel blocks are disjoint, so one Linear over D_c equals a separate projection per source plus a
+learned per-source bias. Padding tokens (a camera the sample lacks, text past its length or past
+`max_text_tokens`) are all zero, with `cond_mask` False. The training loader and the policy at
+inference (frames embedded live, or read from `.emb.npy`) both call `build_condition`.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+EMBEDDED_GRID = 8  # `dustdata embed` stores 64 = 8x8 pooled tokens per frame
+GRIDS = (8, 4)
+
+
+def pool_grid(tokens: np.ndarray, grid: int) -> np.ndarray:
+    """float tokens [..., 64, D] on the 8x8 grid -> float32 [..., grid*grid, D] (exact average of blocks)."""
+    if grid not in GRIDS:
+        raise ValueError(f"vision_grid must be one of {GRIDS}, got {grid}")
+    n, d = tokens.shape[-2:]
+    if n == grid * grid:
+        return np.asarray(tokens, np.float32)
+    if n != EMBEDDED_GRID ** 2:
+        raise ValueError(f"expected {EMBEDDED_GRID ** 2} frame tokens (an 8x8 grid), got {n}")
+    f = EMBEDDED_GRID // grid
+    lead = tokens.shape[:-2]
+    blocks = np.asarray(tokens, np.float32).reshape(*lead, grid, f, grid, f, d)
+    return blocks.mean(axis=(-4, -2)).reshape(*lead, grid * grid, d)
+
+
+@dataclass(frozen=True)
+class ConditionLayout:
+    cameras: tuple[str, ...]
+    vision_dim: int
+    text_dim: int
+    grid: int = EMBEDDED_GRID
+    max_text_tokens: int = 16
+
+    def __post_init__(self):
+        if self.grid not in GRIDS:
+            raise ValueError(f"vision_grid must be one of {GRIDS}, got {self.grid}")
+        if self.max_text_tokens < 1 or not self.cameras:
+            raise ValueError(f"a condition needs at least one camera and one text token, got cameras "
+                             f"{list(self.cameras)} and max_text_tokens {self.max_text_tokens}")
+
+    @property
+    def vision_tokens(self) -> int:
+        """N_v: tokens per frame."""
+        return self.grid * self.grid
+
+    @property
+    def tokens(self) -> int:
+        """N_c."""
+        return len(self.cameras) * self.vision_tokens + self.max_text_tokens
+
+    @property
+    def dim(self) -> int:
+        """D_c."""
+        return self.vision_dim + self.text_dim + len(self.cameras) + 1
+
+    def to_dict(self) -> dict:
+        return dict(asdict(self), cameras=list(self.cameras))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ConditionLayout":
+        return cls(**dict(d, cameras=tuple(d["cameras"])))
+
+
+def build_condition(frame_tokens: dict[str, np.ndarray], text_tokens: np.ndarray, text_mask: np.ndarray,
+                    layout: ConditionLayout, frame_mask: dict[str, np.ndarray] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """-> (cond float32 [..., N_c, D_c], cond_mask bool [..., N_c]) for one sample or a batch.
+
+    frame_tokens: camera -> [..., 64, D_v] (pooled here to the layout's grid) or already [..., N_v, D_v];
+    a layout camera missing from the dict is padding. frame_mask: camera -> bool [...], False where a
+    sample of the batch lacks that camera. text_tokens [..., L, D_t], text_mask bool [..., L]: the
+    first `max_text_tokens` are kept.
+    """
+    unknown = sorted(set(frame_tokens) - set(layout.cameras))
+    if unknown:
+        raise ValueError(f"camera {unknown[0]!r} is not in the condition layout {list(layout.cameras)}")
+    text_tokens, text_mask = np.asarray(text_tokens), np.asarray(text_mask, bool)
+    lead = text_mask.shape[:-1]
+    n_v, d_v, d_t = layout.vision_tokens, layout.vision_dim, layout.text_dim
+    if text_tokens.shape[-1] != d_t:
+        raise ValueError(f"text tokens have {text_tokens.shape[-1]} channels, the layout {d_t}")
+    n_cams, onehot = len(layout.cameras), d_v + d_t
+    cond = np.zeros((*lead, layout.tokens, layout.dim), np.float32)
+    mask = np.zeros((*lead, layout.tokens), bool)
+    for i, cam in enumerate(layout.cameras):
+        if cam not in frame_tokens:
+            continue
+        tokens = pool_grid(frame_tokens[cam], layout.grid)
+        if tokens.shape[-1] != d_v:
+            raise ValueError(f"camera {cam!r}: frame tokens have {tokens.shape[-1]} channels, the layout {d_v}")
+        present = np.ones(lead, bool) if frame_mask is None or cam not in frame_mask else frame_mask[cam]
+        rows = slice(i * n_v, (i + 1) * n_v)
+        np.copyto(cond[..., rows, :d_v], tokens, where=present[..., None, None])  # a bool multiply is ~5x slower
+        cond[..., rows, onehot + i] = present[..., None]
+        mask[..., rows] = present[..., None]
+    m = min(text_mask.shape[-1], layout.max_text_tokens)
+    rows = slice(n_cams * n_v, n_cams * n_v + m)
+    np.copyto(cond[..., rows, d_v:onehot], text_tokens[..., :m, :], where=text_mask[..., :m, None])
+    cond[..., rows, onehot + n_cams] = text_mask[..., :m]
+    mask[..., rows] = text_mask[..., :m]
+    return cond, mask

@@ -1,0 +1,143 @@
+"""Training configs: a TOML file plus `--set key=value` overrides, every key checked.
+
+    stage = "finetune"            # "pretrain" (world-model loss only) or "finetune" (joint loss)
+    model = "dust"                # dust | groot_dit | flare | dit_decoupled | mmdit_joint
+    preset = "small"              # paper | small | tiny; [arch] overrides single dials
+    out = "runs/finetune"
+    init_from = "runs/pretrain"   # a run dir (its latest checkpoint) or a ckpt-XXXXXXX dir
+    steps = 2000
+    [[data]]
+    path = "data/robot"
+    weight = 1.0
+
+An unknown key is refused with the closest known key; values keep their TOML types.
+"""
+from __future__ import annotations
+
+import difflib
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from dust_model import MODELS, PRESETS, DustConfig
+
+STAGES = ("pretrain", "finetune")
+ARCH_KEYS = ("width", "heads", "mmdit_layers", "dit_layers", "ff_mult", "hidden", "cond_layers", "future_tokens",
+             "num_embodiments", "lambda_wm", "lambda_align", "align_layer", "beta_s")
+
+
+class ConfigError(ValueError):
+    """A training config is refused; one line naming the file and key."""
+
+
+@dataclass
+class TrainConfig:
+    out: str = "runs/dust"
+    stage: str = "finetune"
+    model: str = "dust"
+    preset: str = "small"
+    arch: dict = field(default_factory=dict)       # overrides of the preset's architecture dials
+    init_from: str = ""
+    data: list = field(default_factory=list)       # [{"path": ..., "weight": ...}, ...]
+    # padding of state and action: fixed across stages so a pretrained head loads into a finetune run
+    max_state_dim: int = 0                         # 0: the mixture's largest
+    max_action_dim: int = 0
+    vision_grid: int = 4
+    max_text_tokens: int = 16
+    cameras: list = field(default_factory=list)    # condition cameras; empty: all
+    condition: str = "embedded"
+    vision: str = ""                               # live mode: the frozen tower (load_vision spec)
+    seed: int = 0
+    steps: int = 1000
+    batch_size: int = 32
+    grad_accum: int = 1
+    lr: float = 1e-4
+    betas: list = field(default_factory=lambda: [0.95, 0.999])
+    eps: float = 1e-8
+    weight_decay: float = 1e-5
+    warmup: float = 0.05                           # fraction of steps
+    grad_clip: float = 1.0
+    ema: float = 0.0                               # EMA decay of the weights; 0 = off
+    compile: bool = False
+    bf16: bool = True                              # autocast on CUDA
+    num_workers: int = 2
+    shuffle: int = 1000
+    log_every: int = 10
+    ckpt_every: int = 200
+    keep: int = 3
+    device: str = "auto"
+
+    def __post_init__(self):
+        checks = [(self.stage in STAGES, f"stage must be one of {', '.join(STAGES)}, got {self.stage!r}"),
+                  (self.model in MODELS, f"model must be one of {', '.join(MODELS)}, got {self.model!r}"),
+                  (self.preset in PRESETS, f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}"),
+                  (self.steps >= 1 and self.batch_size >= 1 and self.grad_accum >= 1,
+                   "steps, batch_size and grad_accum must be >= 1"),
+                  (bool(self.data), "no [[data]] entries: a run needs at least one dataset"),
+                  (self.ckpt_every >= 1 and self.keep >= 1 and self.log_every >= 1,
+                   "ckpt_every, keep and log_every must be >= 1"),
+                  (0 <= self.warmup < 1, f"warmup is a fraction of the steps in [0, 1), got {self.warmup}")]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(message)
+        for key in self.arch:
+            if key not in ARCH_KEYS:
+                raise ConfigError(_unknown(f"arch.{key}", [f"arch.{k}" for k in ARCH_KEYS]))
+        if self.stage == "pretrain" and self.model == "groot_dit":
+            raise ConfigError("stage 'pretrain' trains the world-model loss only; groot_dit has none "
+                              "(use dust, dit_decoupled, mmdit_joint or flare)")
+
+    def model_config(self, **dims) -> DustConfig:
+        return DustConfig.from_dict({**PRESETS[self.preset].to_dict(), **self.arch, **dims})
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _unknown(key: str, known: list[str]) -> str:
+    close = difflib.get_close_matches(key, known, n=1)
+    return f"unknown config key {key!r}" + (f"; did you mean {close[0]!r}?" if close else "")
+
+
+def _parse_value(text: str):
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text   # a bare string
+
+
+def load(path: str | Path | None = None, overrides: list[str] = (), base: dict | None = None) -> TrainConfig:
+    """The config of file `path` (or `base`), with `key=value` overrides (dotted for arch.* and data.N.*)."""
+    raw = dict(base or {})
+    if path is not None:
+        path = Path(path)
+        try:
+            raw.update(tomllib.loads(path.read_text()))
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read config ({exc.strerror})") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    known = [f.name for f in fields(TrainConfig)]
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item!r}: expected key=value")
+        parts, value = key.strip().split("."), _parse_value(value.strip())
+        if parts[0] == "arch" and len(parts) == 2:
+            raw.setdefault("arch", {})[parts[1]] = value
+        elif parts[0] == "data" and len(parts) == 3 and parts[1].isdigit():
+            entries = raw.setdefault("data", [])
+            if int(parts[1]) >= len(entries):
+                raise ConfigError(f"--set {key}: the config has {len(entries)} [[data]] entries")
+            entries[int(parts[1])][parts[2]] = value
+        elif len(parts) == 1:
+            raw[parts[0]] = value
+        else:
+            raise ConfigError(_unknown(key, known))
+    for key in raw:
+        if key not in known:
+            raise ConfigError((f"{path}: " if path else "") + _unknown(key, known))
+    try:
+        return TrainConfig(**raw)
+    except TypeError as exc:
+        raise ConfigError(f"{path or 'config'}: {exc}") from None

@@ -1,0 +1,171 @@
+"""`dustdata demo [--out DIR] [--quick]`: the whole toolkit on DustBench, end to end, on this machine.
+
+  1. record   expert demos of the cartesian robot as ROS 2 MCAP logs, action-free rollouts of the arm
+              as MP4, and a simulated human hand doing the tasks as EgoDex HDF5 + MP4
+  2. convert  each with its converter (`dustdata convert mcap | video | egodex`), then validate
+  3. stats + embed (the offline tiny tower) + validate
+  4. train    world-model pretraining on the video, then finetuning on the robot + human mixture
+  5. eval     closed loop on DustBench through `Policy.act`
+  6. report   DIR/report.md: the success table, the loss curves, a contact sheet
+
+Every stage is a real command a user would run (they are printed), and finished stages are kept:
+a re-run resumes. `--quick` shrinks everything to a smoke test (a few minutes); it checks that
+each stage produced valid output, not that the policy is any good.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from dustdata.cli import main as dustdata
+from dustdata.sim.dustbench import TASKS
+from dustdata.sim.dustbench import cli as bench_cli
+
+ROBOT, VIDEO_ROBOT = "dustbench_cartesian", "dustbench_arm"
+CAMERAS = ["side", "wrist", "ego_view"]   # the condition layout of every stage, so the pretrained head fits
+
+
+@dataclass(frozen=True)
+class Sizes:
+    tasks: tuple[str, ...]
+    robot_episodes: int          # per task
+    video_episodes: int
+    human_episodes: int
+    preset: str
+    pretrain_steps: int
+    finetune_steps: int
+    batch_size: int
+    eval_episodes: int           # per task
+    workers: int = 2
+
+
+FULL = Sizes(tuple(TASKS), robot_episodes=25, video_episodes=25, human_episodes=10, preset="small",
+             pretrain_steps=300, finetune_steps=1500, batch_size=32, eval_episodes=10)
+QUICK = Sizes(("press_button", "open_drawer"), robot_episodes=2, video_episodes=2, human_episodes=1, preset="tiny",
+              pretrain_steps=4, finetune_steps=6, batch_size=8, eval_episodes=1)
+
+
+def step(argv: list[str], fn=dustdata) -> None:
+    print(f"\n$ {'dustdata' if fn is dustdata else 'python -m dustdata.sim.dustbench'} {' '.join(argv)}", flush=True)
+    code = fn(argv)
+    if code:
+        raise SystemExit(f"demo: the step above failed (exit {code})")
+
+
+def record(out: Path, s: Sizes) -> dict[str, Path]:
+    logs = out / "logs"
+    kinds = {"robot": ("mcap", ROBOT, s.robot_episodes, 0), "video": ("video", VIDEO_ROBOT, s.video_episodes, 10_000),
+             "human": ("egodex", ROBOT, s.human_episodes, 20_000)}
+    for name, (kind, embodiment, episodes, seed) in kinds.items():
+        if not (logs / f"{name}.done").exists():
+            shutil.rmtree(logs / name, ignore_errors=True)
+            step(["record", "--out", str(logs / name), "--kind", kind, "--tasks", ",".join(s.tasks), "--embodiment",
+                  embodiment, "--episodes", str(episodes), "--seed", str(seed), "--workers", str(s.workers)],
+                 bench_cli.main)
+            (logs / f"{name}.done").touch()
+    return {name: logs / name for name in kinds}
+
+
+def prepare(out: Path, s: Sizes) -> dict[str, Path]:
+    """Record, convert, validate, stats and embed: -> {"robot", "video", "human"} embedded dataset folders."""
+    logs = record(out, s)
+    data = out / "data"
+    convert = {
+        "robot": ["convert", "mcap", str(logs["robot"]), "--config", str(logs["robot"] / "topic_map.yaml")],
+        "video": ["convert", "video", str(logs["video"]), "--instructions", str(logs["video"] / "instructions.csv"),
+                  "--fps", "10", "--resize", "96x96", "--camera", "side", "--k", "8"],
+        "human": ["convert", "egodex", str(logs["human"]), "--fps", "10", "--resize", "96x96", "--k", "8"],
+    }
+    done = {}
+    for name, argv in convert.items():
+        raw, emb = data / f"{name}-raw", data / name
+        if not (emb / "manifest.json").exists():
+            step(argv + ["-o", str(raw), "--workers", str(s.workers), "--overwrite"])
+            step(["validate", str(raw)])
+            step(["stats", str(raw)])
+            step(["embed", str(raw), "-o", str(emb), "--workers", "2"])
+            step(["validate", str(emb)])
+        done[name] = emb
+    return done
+
+
+CONFIGS = Path(__file__).parent / "configs"
+
+
+def train(out: Path, s: Sizes, data: dict[str, Path]) -> dict[str, Path]:
+    """The shipped demo configs (pipelines/configs/demo_*.toml), pointed at this demo's folders and sizes."""
+    runs = {"pretrain": out / "runs" / "pretrain", "finetune": out / "runs" / "finetune"}
+    sizes = [f"preset={s.preset!r}", f"batch_size={s.batch_size}", f"num_workers={min(s.workers, 2)}"]
+    if s is QUICK:
+        sizes += ["log_every=2"]
+    jobs = [("demo_pretrain.toml", "pretrain", s.pretrain_steps, [f"data.0.path={str(data['video'])!r}"]),
+            ("demo_joint.toml", "finetune", s.finetune_steps,
+             [f"init_from={str(runs['pretrain'])!r}", f"data.0.path={str(data['robot'])!r}",
+              f"data.1.path={str(data['human'])!r}"])]
+    for config, name, steps, paths in jobs:
+        if not (runs[name] / "summary.json").exists():
+            sets = [f"out={str(runs[name])!r}", f"steps={steps}", *sizes, *paths]
+            step(["train", str(CONFIGS / config), "--resume", *[a for x in sets for a in ("--set", x)]])
+    return runs
+
+
+def evaluate(out: Path, s: Sizes, run: Path) -> dict:
+    results = out / "eval" / "results.json"
+    if not results.exists():
+        step(["eval", str(run), "--bench", "dustbench", "--embodiment", ROBOT, "--tasks", ",".join(s.tasks),
+              "--episodes", str(s.eval_episodes), "--workers", str(s.workers), "--out", str(out / "eval"),
+              "--video", "1" if s is FULL else "0"])
+    return json.loads(results.read_text())
+
+
+def report(out: Path, s: Sizes, data: dict[str, Path], runs: dict[str, Path], seconds: float) -> Path:
+    step(["inspect", str(data["robot"]), "--png", str(out / "contact_sheet.png")])
+    counts = {n: json.loads((p / "manifest.json").read_text()) for n, p in data.items()}
+    table = (out / "eval" / "results.md").read_text()
+    finals = {n: json.loads((r / "metrics.jsonl").read_text().splitlines()[-1]) for n, r in runs.items()}
+    lines = [
+        "# DustBench demo report", "",
+        f"{'Quick smoke run' if s is QUICK else 'Full demo'}: {len(s.tasks)} tasks, preset `{s.preset}`, "
+        f"{time.strftime('%Y-%m-%d %H:%M')}, {seconds / 60:.1f} min on this machine.", "",
+        "## Data", "", "| dataset | episodes | samples | embodiment |", "|---|---|---|---|",
+        *[f"| {n} | {sum(x['episodes'] for x in m['shards'])} | {sum(x['samples'] for x in m['shards'])} | "
+          f"{', '.join(m['embodiments'])} |" for n, m in counts.items()], "",
+        "## Training", "",
+        *[f"- {n}: {f['step']} steps, final loss {f['loss']:.4f} "
+          f"({', '.join(f'{k[5:]} {v:.4f}' for k, v in f.items() if k.startswith('loss_'))}); "
+          f"curves: ![{n}](runs/{n}/loss.png)" for n, f in finals.items()], "",
+        "## Closed-loop success (finetuned policy, 95% Wilson intervals)", "", table, "",
+        "## Contact sheet of the robot dataset", "", "![contact sheet](contact_sheet.png)", "",
+    ]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def run(out: Path, quick: bool) -> int:
+    s, t0 = (QUICK if quick else FULL), time.time()
+    out.mkdir(parents=True, exist_ok=True)
+    data = prepare(out, s)
+    runs = train(out, s, data)
+    evaluate(out, s, runs["finetune"])
+    path = report(out, s, data, runs, time.time() - t0)
+    print(f"\ndemo done in {(time.time() - t0) / 60:.1f} min: {path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="dustdata demo", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default %(default)s)")
+    p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke test of every stage")
+    args = p.parse_args(argv)
+    return run(args.out, args.quick)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""The inference Policy: a trained run, its frozen encoders and normalizer, behind one `act` call.
+
+    policy = Policy.load("runs/finetune")          # the latest checkpoint (EMA weights if the run kept them)
+    chunk = policy.act({"side": rgb, "wrist": rgb}, state, "open the red drawer",
+                       embodiment="dustbench_arm", steps=4, q=1, mode="joint")   # [k, d_a], robot units
+
+Frames are embedded live with the run's vision tower (the one its datasets were embedded with:
+`tiny` is rebuilt from its seed; a real tower needs `vision="siglip:DIR"` and must hash the same),
+pooled and laid out exactly as the training loader does (pipelines/condition.py), rounded through
+float16 as the stored embeddings were. The state is normalized with the run's statistics and the
+sampled chunk de-normalized. `reset(seed)` seeds the sampling noise, so an episode is reproducible.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dust_model import DustConfig, build
+from pipelines import checkpoint
+from pipelines.condition import ConditionLayout, build_condition
+from pipelines.data import Normalizer
+
+
+class PolicyError(ValueError):
+    """A run cannot serve as a policy, or an act call is malformed; one line naming what."""
+
+
+class Policy:
+    def __init__(self, model, meta: dict, tower, text, device: str = "cpu"):
+        self.model, self.meta, self.tower, self.text = model.eval(), meta, tower, text
+        self.device = torch.device(device)
+        self.cfg: DustConfig = model.cfg
+        self.layout = ConditionLayout.from_dict(meta["layout"])
+        self.normalizer = Normalizer.from_dict(meta["normalizer"])
+        self.info = {n: e for n, e in meta["embodiments"].items() if e["action_dim"] > 0}
+        self.generator = torch.Generator(self.device).manual_seed(0)
+        self.last_nfe = 0
+
+    @classmethod
+    def load(cls, run: str | Path, vision: str | None = None, device: str = "cpu", ema: bool | None = None) -> "Policy":
+        from dustdata.embed import load_text, load_vision
+
+        ckpt = checkpoint.resolve(run)
+        meta = checkpoint.load_meta(ckpt)
+        model = build(meta["model"], DustConfig.from_dict(meta["model_config"]))
+        has_ema = (ckpt / "ema.safetensors").is_file()
+        model.load_state_dict(checkpoint.load_weights(ckpt, ema=has_ema if ema is None else ema))
+        want = meta["embedder"]
+        if vision is None:
+            if want.get("backend") != "tiny":
+                raise PolicyError(f"{ckpt}: its datasets were embedded with {want.get('backend')}:{want.get('model')}; "
+                                  f"pass vision='{want.get('backend')}:DIR' (the local checkpoint)")
+            vision = "tiny"
+        tower = load_vision(vision, device)
+        if tower.weights_sha256 != want.get("weights_sha256"):
+            raise PolicyError(f"{vision}: weights differ from the tower the run's datasets were embedded with "
+                              f"({want.get('model')})")
+        text = load_text(device)
+        if text.weights_sha256 != want["text"]["weights_sha256"]:
+            raise PolicyError("the MiniLM text model differs from the one the run's instructions were embedded with")
+        return cls(model.to(device), dict(meta, checkpoint=str(ckpt)), tower, text, device)
+
+    @property
+    def embodiments(self) -> list[str]:
+        return list(self.info)
+
+    @property
+    def cameras(self) -> list[str]:
+        return list(self.layout.cameras)
+
+    @property
+    def chunk(self) -> int:
+        return self.cfg.chunk
+
+    def reset(self, seed: int) -> None:
+        self.generator.manual_seed(int(seed))
+
+    def condition(self, images: dict[str, np.ndarray], instruction: str) -> tuple[np.ndarray, np.ndarray]:
+        frames = {}
+        for cam in self.layout.cameras:
+            if cam in images:
+                frames[cam] = self.tower.pooled(np.asarray(images[cam], np.uint8)[None])[0].astype(np.float32)
+        if not frames:
+            raise PolicyError(f"no image for any of the policy's cameras {self.cameras} (got {sorted(images)})")
+        text = self.text.embed([instruction])
+        return build_condition(frames, text["tokens"][0].astype(np.float32), text["mask"][0], self.layout)
+
+    @torch.no_grad()
+    def act(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, *, embodiment: str | None = None,
+            steps: int = 4, q: int = 1, mode: str = "joint") -> np.ndarray:
+        name = embodiment or self.embodiments[0]
+        if name not in self.info:
+            raise PolicyError(f"the policy cannot act for {name!r}; it was trained for {', '.join(self.embodiments)}")
+        info, cfg = self.info[name], self.cfg
+        cond, cond_mask = self.condition(images, instruction)
+        state_n, _ = self.normalizer.normalize(name, np.asarray(state, np.float32))
+        d_s = len(state_n)
+        dev = self.device
+        batch = {
+            "cond": torch.from_numpy(cond)[None].to(dev), "cond_mask": torch.from_numpy(cond_mask)[None].to(dev),
+            "state": torch.zeros(1, cfg.state_dim, device=dev), "state_mask": torch.zeros(1, cfg.state_dim, dtype=torch.bool, device=dev),
+            "action": torch.zeros(1, cfg.chunk, cfg.action_dim, device=dev),
+            "action_mask": torch.zeros(1, cfg.chunk, cfg.action_dim, dtype=torch.bool, device=dev),
+            "future": torch.zeros(1, cfg.vision_tokens, cfg.vision_dim, device=dev),
+            "future_mask": torch.zeros(1, dtype=torch.bool, device=dev),
+            "embodiment": torch.tensor([info["id"]], device=dev),
+        }
+        batch["state"][0, :d_s] = torch.from_numpy(state_n)
+        batch["state_mask"][0, :d_s] = True
+        out = self.model.sample(batch, steps=steps, q=q, mode=mode, generator=self.generator)
+        self.last_nfe = out["nfe"]
+        return self.normalizer.denormalize_action(name, out["action"][0].float().cpu().numpy())
