@@ -57,35 +57,49 @@ def step(argv: list[str], fn=dustdata) -> None:
         raise SystemExit(f"demo: the step above failed (exit {code})")
 
 
-def record(out: Path, s: Sizes) -> dict[str, Path]:
-    logs = out / "logs"
-    kinds = {"robot": ("mcap", ROBOT, s.robot_episodes, 0), "video": ("video", VIDEO_ROBOT, s.video_episodes, 10_000),
-             "human": ("egodex", ROBOT, s.human_episodes, 20_000)}
-    for name, (kind, embodiment, episodes, seed) in kinds.items():
-        if not (logs / f"{name}.done").exists():
-            shutil.rmtree(logs / name, ignore_errors=True)
-            step(["record", "--out", str(logs / name), "--kind", kind, "--tasks", ",".join(s.tasks), "--embodiment",
-                  embodiment, "--episodes", str(episodes), "--seed", str(seed), "--workers", str(s.workers)],
-                 bench_cli.main)
-            (logs / f"{name}.done").touch()
-    return {name: logs / name for name in kinds}
+@dataclass(frozen=True)
+class Source:
+    kind: str          # mcap | video | egodex
+    embodiment: str    # the robot that acts (egodex: the cartesian expert under the simulated hand)
+    episodes: int      # per task
+    seed: int          # first seed; sources never share seeds
 
 
-def prepare(out: Path, s: Sizes) -> dict[str, Path]:
-    """Record, convert, validate, stats and embed: -> {"robot", "video", "human"} embedded dataset folders."""
-    logs = record(out, s)
-    data = out / "data"
-    convert = {
-        "robot": ["convert", "mcap", str(logs["robot"]), "--config", str(logs["robot"] / "topic_map.yaml")],
-        "video": ["convert", "video", str(logs["video"]), "--instructions", str(logs["video"] / "instructions.csv"),
-                  "--fps", "10", "--resize", "96x96", "--camera", "side", "--k", "8"],
-        "human": ["convert", "egodex", str(logs["human"]), "--fps", "10", "--resize", "96x96", "--k", "8"],
-    }
+def sources(s: Sizes) -> dict[str, Source]:
+    return {"robot": Source("mcap", ROBOT, s.robot_episodes, 0),
+            "video": Source("video", VIDEO_ROBOT, s.video_episodes, 10_000),
+            "human": Source("egodex", ROBOT, s.human_episodes, 20_000)}
+
+
+def record(logs: Path, name: str, src: Source, s: Sizes) -> Path:
+    if not (logs / f"{name}.done").exists():
+        shutil.rmtree(logs / name, ignore_errors=True)
+        step(["record", "--out", str(logs / name), "--kind", src.kind, "--tasks", ",".join(s.tasks), "--embodiment",
+              src.embodiment, "--episodes", str(src.episodes), "--seed", str(src.seed), "--workers", str(s.workers)],
+             bench_cli.main)
+        (logs / f"{name}.done").touch()
+    return logs / name
+
+
+def convert_argv(kind: str, logs: Path) -> list[str]:
+    if kind == "mcap":
+        return ["convert", "mcap", str(logs), "--config", str(logs / "topic_map.yaml")]
+    if kind == "video":
+        return ["convert", "video", str(logs), "--instructions", str(logs / "instructions.csv"), "--fps", "10",
+                "--resize", "96x96", "--camera", "side", "--k", "8"]
+    return ["convert", "egodex", str(logs), "--fps", "10", "--resize", "96x96", "--k", "8"]
+
+
+def prepare(out: Path, s: Sizes, srcs: dict[str, Source] | None = None) -> dict[str, Path]:
+    """Record, convert, validate, stats and embed each source: -> name -> embedded dataset folder."""
     done = {}
-    for name, argv in convert.items():
-        raw, emb = data / f"{name}-raw", data / name
+    for name, src in (srcs or sources(s)).items():
+        raw, emb = out / "data" / f"{name}-raw", out / "data" / name
         if not (emb / "manifest.json").exists():
-            step(argv + ["-o", str(raw), "--workers", str(s.workers), "--overwrite"])
+            logs = record(out / "logs", name, src, s)
+            # several shards per dataset, so that loader workers and ranks read different ones
+            step(convert_argv(src.kind, logs) + ["-o", str(raw), "--workers", str(s.workers), "--overwrite",
+                                                 "--max-shard-samples", "400"])
             step(["validate", str(raw)])
             step(["stats", str(raw)])
             step(["embed", str(raw), "-o", str(emb), "--workers", "2"])

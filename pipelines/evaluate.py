@@ -177,7 +177,7 @@ class Rollouts:
         return env, obs
 
     def act(self, obs: dict, setting: Setting) -> np.ndarray:
-        images = {cam: obs["images"][cam] for cam in self.policy.cameras}
+        images = {cam: obs["images"][cam] for cam in self.policy.cameras if cam in obs["images"]}
         return np.asarray(self.policy.act(images, obs["state"], obs["instruction"], embodiment=self.embodiment,
                                           steps=self.n_a, q=setting.q, mode=setting.mode))
 
@@ -266,9 +266,10 @@ def _check(tasks, embodiment, policy, exec_horizon, episodes, seeds, n_a, qs, wo
         raise EvalError(f"unknown embodiment {embodiment!r}; DustBench has {', '.join(EMBODIMENTS)}")
     if embodiment not in policy.embodiments:
         raise EvalError(f"the policy cannot act for {embodiment}; it acts for {', '.join(policy.embodiments)}")
-    missing = [c for c in policy.cameras if c not in CAMERAS]
-    if missing:
-        raise EvalError(f"the policy wants camera(s) {', '.join(missing)}; DustBench has {', '.join(CAMERAS)}")
+    # a camera of the policy's layout that DustBench lacks (a human-video view) is padding, as in training;
+    # a policy that sees none of DustBench's cameras would act blind
+    if policy.cameras and not any(c in CAMERAS for c in policy.cameras):
+        raise EvalError(f"the policy wants camera(s) {', '.join(policy.cameras)}; DustBench has {', '.join(CAMERAS)}")
     k = policy.chunk
     h = max(1, k // 2) if exec_horizon is None else exec_horizon
     if not 1 <= h <= k:

@@ -1,0 +1,232 @@
+"""The paper's claims in miniature on DustBench; results into bench/REPRODUCTION.md, every number computed here.
+
+  python bench/reproduce.py [--out bench/out/reproduce] [--seeds 3] [--steps 1500] [--episodes 10] [--rows main,...]
+
+Same data and training budget (steps, batch, preset `small`) for every row; each row is trained
+with --seeds seeds; success rates are the mean over seeds with a 95% t-interval. Resumable: a
+finished run or evaluation is skipped, so the tables accumulate over several invocations, and
+REPRODUCTION.md is rewritten after every seed with what has finished.
+
+Rows (paper tables in brackets):
+  main        dust vs groot_dit vs flare, trained on the robot demos                 [Tables 1-3]
+  ablation    dit_decoupled and mmdit_joint vs dust                                  [Table 6a]
+  scaling     dust: asynchronous N_o in {4, 16, 32} at N_A = 4 vs synchronous N_A = N_o  [Table 4, appendix]
+  pretrain    video pretraining then few demos vs the few demos alone                [Table 5b]
+  joint       robot + the second embodiment (arm) + human hands vs robot alone       [Table 5a]
+  zero_vision zero vision denoising steps vs the default                             [appendix]
+  noise_mse   action MSE given the true future embedding plus noise 0..1            [appendix]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from pipelines.demo import CONFIGS, FULL, ROBOT, Source, prepare, sources  # noqa: E402
+
+ROWS = ("main", "ablation", "scaling", "pretrain", "joint", "zero_vision", "noise_mse")
+FEW = 5                                    # demos per task for the few-demo rows
+T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228]   # t quantiles, df 1..10
+NOISE_LEVELS = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)
+
+
+def t95(values: list[float]) -> tuple[float, float]:
+    """Mean and the half-width of a 95% t-interval (0 for a single value)."""
+    v = np.asarray(values, float)
+    if len(v) < 2:
+        return float(v.mean()), 0.0
+    return float(v.mean()), float(T975[min(len(v) - 1, len(T975)) - 1] * v.std(ddof=1) / math.sqrt(len(v)))
+
+
+class Repro:
+    def __init__(self, out: Path, seeds: int, steps: int, episodes: int, workers: int):
+        self.out, self.seeds, self.steps, self.episodes, self.workers = out, list(range(seeds)), steps, episodes, workers
+        self.base = tomllib.loads((CONFIGS / "demo_joint.toml").read_text())
+
+    def data(self) -> dict[str, Path]:
+        srcs = {**sources(FULL), "robot_few": Source("mcap", ROBOT, FEW, 30_000),
+                "arm": Source("mcap", "dustbench_arm", FULL.robot_episodes, 40_000)}
+        return prepare(self.out, FULL, srcs)
+
+    def train(self, name: str, seed: int, data: list[dict], model: str = "dust", stage: str = "finetune",
+              init_from: str = "") -> Path:
+        from pipelines.config import load
+        from pipelines.train import Trainer
+
+        run = self.out / "runs" / f"{name}-s{seed}"
+        if (run / "summary.json").exists():
+            return run
+        cfg = load(base={**self.base, "out": str(run), "model": model, "stage": stage, "init_from": init_from,
+                         "steps": self.steps, "seed": seed, "data": data, "log_every": 100})
+        print(f"\n== train {run.name}: {model}, {stage}, {self.steps} steps", flush=True)
+        Trainer(cfg, resume=True).fit()
+        return run
+
+    def eval(self, run: Path, tag: str, n_a: int = 4, q: int = 1, zero_vision: bool = False) -> dict:
+        from pipelines.evaluate import evaluate
+
+        out = self.out / "eval" / run.name / tag
+        if not (out / "results.json").exists():
+            print(f"\n== eval {run.name} {tag}", flush=True)
+            evaluate(run, embodiment=ROBOT, episodes=self.episodes, seeds=(0,), n_a=n_a, qs=(q,),
+                     zero_vision=zero_vision, workers=self.workers, out=out)
+        results = json.loads((out / "results.json").read_text())
+        row = results["settings"][-1]   # the zero-vision row comes after the joint one
+        return {"overall": row["overall"]["rate"], **{c: v["rate"] for c, v in row["categories"].items()},
+                "latency_ms": row["latency_ms"]["mean"], "nfe": row["mean_nfe"]}
+
+    def noise_mse(self, run: Path, held_out: Path) -> dict:
+        """Inverse dynamics on held-out batches: the true future, mixed with noise, held clean (tau_o = 1)."""
+        import torch
+
+        from dust_model import DustConfig, build
+        from pipelines import checkpoint
+        from pipelines.data import MixtureSpec, make_loader
+
+        path = self.out / "eval" / run.name / "noise_mse.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        ckpt = checkpoint.resolve(run)
+        meta = checkpoint.load_meta(ckpt)
+        model = build(meta["model"], DustConfig.from_dict(meta["model_config"])).eval()
+        model.load_state_dict(checkpoint.load_weights(ckpt))
+        c = meta["config"]
+        spec = MixtureSpec.from_config([{"path": str(held_out)}], vision_grid=c["vision_grid"],
+                                       max_text_tokens=c["max_text_tokens"], cameras=c["cameras"],
+                                       max_state_dim=c["max_state_dim"], max_action_dim=c["max_action_dim"])
+        batches = [b for _, b in zip(range(8), make_loader(spec, 64, num_workers=0, seed=123))]
+        out = {}
+        for level in NOISE_LEVELS:
+            err, n = 0.0, 0
+            for i, b in enumerate(batches):
+                g = torch.Generator().manual_seed(i)
+                noisy = dict(b, future=(1 - level) * b["future"] + level * torch.randn(b["future"].shape, generator=g))
+                pred = model.sample(noisy, steps=4, mode="inverse", generator=g)["action"]
+                m = b["action_mask"].float()
+                err, n = err + float(((pred - b["action"]) ** 2 * m).sum()), n + float(m.sum())
+            out[str(level)] = err / n
+        path.write_text(json.dumps(out, indent=1))
+        return out
+
+    def run(self, rows: list[str], on_seed=lambda res: None) -> dict:
+        data = self.data()
+        robot, few = [{"path": str(data["robot"])}], [{"path": str(data["robot_few"])}]
+        res: dict = {r: {} for r in rows}
+        for seed in self.seeds:
+            dust = self.train("dust-robot", seed, robot)
+            if "main" in rows or "ablation" in rows:
+                models = (["dust", "groot_dit", "flare"] if "main" in rows else []) + \
+                         (["dit_decoupled", "mmdit_joint"] if "ablation" in rows else [])
+                for m in models:
+                    run = dust if m == "dust" else self.train(f"{m}-robot", seed, robot, model=m)
+                    for r in ("main", "ablation"):
+                        if r in rows and (m == "dust" or m in (("groot_dit", "flare") if r == "main"
+                                                               else ("dit_decoupled", "mmdit_joint"))):
+                            res[r].setdefault(m, []).append(self.eval(run, "default"))
+            if "scaling" in rows:
+                for n_o in (4, 16, 32):
+                    res["scaling"].setdefault(f"async N_A=4 N_o={n_o}", []).append(
+                        self.eval(dust, f"async-{n_o}", n_a=4, q=n_o // 4))
+                    res["scaling"].setdefault(f"sync N_A=N_o={n_o}", []).append(
+                        self.eval(dust, f"sync-{n_o}", n_a=n_o, q=1))
+            if "zero_vision" in rows:
+                res["zero_vision"].setdefault("default (4 vision steps)", []).append(self.eval(dust, "default"))
+                res["zero_vision"].setdefault("zero vision steps", []).append(self.eval(dust, "zero-vision",
+                                                                                          zero_vision=True))
+            if "pretrain" in rows:
+                pre = self.train("pretrain-video", seed, [{"path": str(data["video"])}], stage="pretrain")
+                res["pretrain"].setdefault("video pretrain + few demos", []).append(
+                    self.eval(self.train("dust-few-pretrained", seed, few, init_from=str(pre)), "default"))
+                res["pretrain"].setdefault("few demos alone", []).append(
+                    self.eval(self.train("dust-few", seed, few), "default"))
+            if "joint" in rows:
+                mix = [{"path": str(data["robot"]), "weight": 2.0}, {"path": str(data["arm"]), "weight": 1.0},
+                       {"path": str(data["human"]), "weight": 1.0}]
+                res["joint"].setdefault("robot alone", []).append(self.eval(dust, "default"))
+                res["joint"].setdefault("robot + arm + human", []).append(
+                    self.eval(self.train("dust-joint", seed, mix), "default"))
+            if "noise_mse" in rows:
+                res["noise_mse"].setdefault("dust", []).append(self.noise_mse(dust, data["robot_few"]))
+            on_seed(res)
+        return res
+
+
+def markdown(res: dict, meta: dict) -> str:
+    lines = ["# DustBench reproduction of the paper's claims", "",
+             f"Written by `bench/reproduce.py` on {time.strftime('%Y-%m-%d')} ({meta['cpu']}); every number below "
+             f"comes from its runs. Training: preset `small`, {meta['steps']} steps, batch 32, lr 3e-4, the same data "
+             f"for every row of a table; evaluation: {meta['episodes']} episodes per task x 6 tasks of "
+             f"`dustbench_cartesian`, N_A = 4, exec horizon 4. Cells: mean success over seeds "
+             f"[95% t-interval half-width], n = number of seeds finished.", ""]
+    titles = {"main": "1. DUST vs GR00T-style DiT vs FLARE (paper Tables 1-3)",
+              "ablation": "2. Ablations (paper Table 6a)",
+              "scaling": "3. Test-time scaling: asynchronous vs synchronous (paper Table 4 and appendix)",
+              "pretrain": f"4. Video pretraining, then {FEW} demos per task (paper Table 5b)",
+              "joint": "5. Joint training with the second embodiment and human hands (paper Table 5a)",
+              "zero_vision": "6. Zero vision denoising steps (appendix)"}
+    for row, title in titles.items():
+        if not res.get(row):
+            continue
+        cols = ["overall", "pick_place", "open_close", "other"]
+        lines += [f"## {title}", "", "| | n | " + " | ".join(cols) + " | ms/call | nfe |",
+                  "|---|---|" + "---|" * (len(cols) + 2)]
+        for name, evals in res[row].items():
+            cells = []
+            for c in cols:
+                m, h = t95([e[c] for e in evals])
+                cells.append(f"{100 * m:.1f} [±{100 * h:.1f}]")
+            lines.append(f"| {name} | {len(evals)} | " + " | ".join(cells) +
+                         f" | {np.mean([e['latency_ms'] for e in evals]):.1f} | {np.mean([e['nfe'] for e in evals]):.0f} |")
+        lines.append("")
+    if res.get("noise_mse"):
+        evals = res["noise_mse"]["dust"]
+        lines += ["## 7. Action MSE given the true future embedding plus noise (appendix)", "",
+                  "Inverse-dynamics sampling (tau_o = 1 held) on held-out demos; future = (1 - level) x true + "
+                  "level x noise; MSE of the normalized actions over real dims and steps.", "",
+                  "| noise level | n | MSE |", "|---|---|---|"]
+        for level in NOISE_LEVELS:
+            m, h = t95([e[str(level)] for e in evals])
+            lines.append(f"| {level} | {len(evals)} | {m:.4f} [±{h:.4f}] |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=REPO / "bench" / "out" / "reproduce")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--episodes", type=int, default=10, help="per task")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--rows", default=",".join(ROWS), help="comma-separated subset of " + ", ".join(ROWS))
+    p.add_argument("--report", type=Path, default=REPO / "bench" / "REPRODUCTION.md")
+    args = p.parse_args()
+    rows = args.rows.split(",")
+    unknown = [r for r in rows if r not in ROWS]
+    if unknown:
+        p.error(f"unknown rows {', '.join(unknown)}; choose from {', '.join(ROWS)}")
+    sys.path.insert(0, str(REPO / "bench"))
+    from report import cpu_model
+
+    meta = {"cpu": cpu_model(), "steps": args.steps, "episodes": args.episodes}
+
+    def write(res: dict) -> None:
+        args.report.write_text(markdown(res, meta))
+        (args.out / "results.json").write_text(json.dumps(res, indent=1))
+        print(f"\nwrote {args.report}", flush=True)
+
+    Repro(args.out, args.seeds, args.steps, args.episodes, args.workers).run(rows, write)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
