@@ -348,6 +348,11 @@ def build_parser() -> argparse.ArgumentParser:
     e = verbs.add_parser("embodiments", help="list the registered embodiments, or show one spec")
     e.add_argument("name", nargs="?", help="a registered name or a path to an embodiment JSON file")
     e.set_defaults(fn=cmd_embodiments)
+    # listed here for `dustdata --help`; `main` hands their argv to pipelines (see DELEGATED)
+    for verb, text in (("train", "train DUST or a baseline from a TOML config (pretrain / finetune, torchrun)"),
+                       ("eval", "closed-loop evaluation of a trained run on DustBench"),
+                       ("demo", "the whole toolkit on DustBench: record, convert, embed, train, eval, report")):
+        verbs.add_parser(verb, help=f"{text}; see `dustdata {verb} --help`", add_help=False)
     return p
 
 

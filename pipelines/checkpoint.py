@@ -18,6 +18,8 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from dustdata.shards.files import fsync_dir
+
 PATTERN = re.compile(r"^ckpt-(\d{7})$")
 
 
@@ -44,14 +46,6 @@ def resolve(path: str | Path) -> Path:
     return found[-1]
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def save(run: Path, step: int, model: torch.nn.Module, meta: dict, train_state: dict,
          ema: dict[str, torch.Tensor] | None = None, keep: int = 3) -> Path:
     run = Path(run)
@@ -66,11 +60,11 @@ def save(run: Path, step: int, model: torch.nn.Module, meta: dict, train_state: 
     for f in tmp.iterdir():
         with open(f, "rb+") as fh:
             os.fsync(fh.fileno())
-    _fsync_dir(tmp)
+    fsync_dir(tmp)
     if final.exists():
         shutil.rmtree(final)
     tmp.rename(final)
-    _fsync_dir(run)
+    fsync_dir(run)
     for old in checkpoints(run)[:-keep]:
         shutil.rmtree(old)
     return final
