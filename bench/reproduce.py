@@ -1,11 +1,11 @@
 """The paper's claims in miniature on DustBench; results into bench/REPRODUCTION.md, every number computed here.
 
-  python bench/reproduce.py [--out bench/out/reproduce] [--seeds 3] [--steps 1500] [--episodes 10] [--rows main,...]
+  python bench/reproduce.py [--out out/reproduce] [--seeds 3] [--steps 1500] [--episodes 10] [--rows main,...]
 
 Same data and training budget (steps, batch, preset `small`) for every row; each row is trained
 with --seeds seeds; success rates are the mean over seeds with a 95% t-interval. Resumable: a
 finished run or evaluation is skipped, so the tables accumulate over several invocations, and
-REPRODUCTION.md is rewritten after every seed with what has finished.
+REPRODUCTION.md is rewritten after every row of every seed with what has finished.
 
 Rows (paper tables in brackets):
   main        dust vs groot_dit vs flare, trained on the robot demos                 [Tables 1-3]
@@ -31,7 +31,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipelines.demo import CONFIGS, FULL, ROBOT, Source, prepare, sources  # noqa: E402
+from pipelines.demo import CONFIGS, FULL, QUICK, ROBOT, Source, prepare, sources  # noqa: E402
 
 ROWS = ("main", "ablation", "scaling", "pretrain", "joint", "zero_vision", "noise_mse")
 FEW = 5                                    # demos per task for the few-demo rows
@@ -48,14 +48,18 @@ def t95(values: list[float]) -> tuple[float, float]:
 
 
 class Repro:
-    def __init__(self, out: Path, seeds: int, steps: int, episodes: int, workers: int):
+    def __init__(self, out: Path, seeds: int, steps: int, episodes: int, workers: int, quick: bool = False):
         self.out, self.seeds, self.steps, self.episodes, self.workers = out, list(range(seeds)), steps, episodes, workers
+        self.sizes = QUICK if quick else FULL
         self.base = tomllib.loads((CONFIGS / "demo_joint.toml").read_text())
+        if quick:
+            self.base.update(preset="tiny", batch_size=8, num_workers=1)
 
     def data(self) -> dict[str, Path]:
-        srcs = {**sources(FULL), "robot_few": Source("mcap", ROBOT, FEW, 30_000),
-                "arm": Source("mcap", "dustbench_arm", FULL.robot_episodes, 40_000)}
-        return prepare(self.out, FULL, srcs)
+        s = self.sizes
+        srcs = {**sources(s), "robot_few": Source("mcap", ROBOT, min(FEW, s.robot_episodes), 30_000),
+                "arm": Source("mcap", "dustbench_arm", s.robot_episodes, 40_000)}
+        return prepare(self.out, s, srcs)
 
     def train(self, name: str, seed: int, data: list[dict], model: str = "dust", stage: str = "finetune",
               init_from: str = "") -> Path:
@@ -77,7 +81,7 @@ class Repro:
         out = self.out / "eval" / run.name / tag
         if not (out / "results.json").exists():
             print(f"\n== eval {run.name} {tag}", flush=True)
-            evaluate(run, embodiment=ROBOT, episodes=self.episodes, seeds=(0,), n_a=n_a, qs=(q,),
+            evaluate(run, tasks=self.sizes.tasks, embodiment=ROBOT, episodes=self.episodes, seeds=(0,), n_a=n_a, qs=(q,),
                      zero_vision=zero_vision, workers=self.workers, out=out)
         results = json.loads((out / "results.json").read_text())
         row = results["settings"][-1]   # the zero-vision row comes after the joint one
@@ -117,7 +121,8 @@ class Repro:
         path.write_text(json.dumps(out, indent=1))
         return out
 
-    def run(self, rows: list[str], on_seed=lambda res: None) -> dict:
+    def run(self, rows: list[str], on_progress=lambda res: None) -> dict:
+        """Seeds outermost, so the first seed covers every row first; on_progress(res) after each row."""
         data = self.data()
         robot, few = [{"path": str(data["robot"])}], [{"path": str(data["robot_few"])}]
         res: dict = {r: {} for r in rows}
@@ -132,39 +137,45 @@ class Repro:
                         if r in rows and (m == "dust" or m in (("groot_dit", "flare") if r == "main"
                                                                else ("dit_decoupled", "mmdit_joint"))):
                             res[r].setdefault(m, []).append(self.eval(run, "default"))
+            on_progress(res)
             if "scaling" in rows:
                 for n_o in (4, 16, 32):
                     res["scaling"].setdefault(f"async N_A=4 N_o={n_o}", []).append(
                         self.eval(dust, f"async-{n_o}", n_a=4, q=n_o // 4))
                     res["scaling"].setdefault(f"sync N_A=N_o={n_o}", []).append(
                         self.eval(dust, f"sync-{n_o}", n_a=n_o, q=1))
+            on_progress(res)
             if "zero_vision" in rows:
                 res["zero_vision"].setdefault("default (4 vision steps)", []).append(self.eval(dust, "default"))
                 res["zero_vision"].setdefault("zero vision steps", []).append(self.eval(dust, "zero-vision",
                                                                                           zero_vision=True))
+            on_progress(res)
             if "pretrain" in rows:
                 pre = self.train("pretrain-video", seed, [{"path": str(data["video"])}], stage="pretrain")
                 res["pretrain"].setdefault("video pretrain + few demos", []).append(
                     self.eval(self.train("dust-few-pretrained", seed, few, init_from=str(pre)), "default"))
                 res["pretrain"].setdefault("few demos alone", []).append(
                     self.eval(self.train("dust-few", seed, few), "default"))
+            on_progress(res)
             if "joint" in rows:
                 mix = [{"path": str(data["robot"]), "weight": 2.0}, {"path": str(data["arm"]), "weight": 1.0},
                        {"path": str(data["human"]), "weight": 1.0}]
                 res["joint"].setdefault("robot alone", []).append(self.eval(dust, "default"))
                 res["joint"].setdefault("robot + arm + human", []).append(
                     self.eval(self.train("dust-joint", seed, mix), "default"))
+            on_progress(res)
             if "noise_mse" in rows:
                 res["noise_mse"].setdefault("dust", []).append(self.noise_mse(dust, data["robot_few"]))
-            on_seed(res)
+            on_progress(res)
         return res
 
 
 def markdown(res: dict, meta: dict) -> str:
     lines = ["# DustBench reproduction of the paper's claims", "",
              f"Written by `bench/reproduce.py` on {time.strftime('%Y-%m-%d')} ({meta['cpu']}); every number below "
-             f"comes from its runs. Training: preset `small`, {meta['steps']} steps, batch 32, lr 3e-4, the same data "
-             f"for every row of a table; evaluation: {meta['episodes']} episodes per task x 6 tasks of "
+             f"comes from its runs. Training: preset `{meta['preset']}`, {meta['steps']} steps, batch {meta['batch']}, "
+             f"lr {meta['lr']}, the same data "
+             f"for every row of a table; evaluation: {meta['episodes']} episodes per task x {meta['tasks']} tasks of "
              f"`dustbench_cartesian`, N_A = 4, exec horizon 4. Cells: mean success over seeds "
              f"[95% t-interval half-width], n = number of seeds finished.", ""]
     titles = {"main": "1. DUST vs GR00T-style DiT vs FLARE (paper Tables 1-3)",
@@ -182,6 +193,9 @@ def markdown(res: dict, meta: dict) -> str:
         for name, evals in res[row].items():
             cells = []
             for c in cols:
+                if any(c not in e for e in evals):   # a category outside the evaluated tasks
+                    cells.append("-")
+                    continue
                 m, h = t95([e[c] for e in evals])
                 cells.append(f"{100 * m:.1f} [±{100 * h:.1f}]")
             lines.append(f"| {name} | {len(evals)} | " + " | ".join(cells) +
@@ -202,13 +216,15 @@ def markdown(res: dict, meta: dict) -> str:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", type=Path, default=REPO / "bench" / "out" / "reproduce")
+    p.add_argument("--out", type=Path, default=REPO / "out" / "reproduce",
+                   help="runs and data (default %(default)s; `--out out/demo` reuses the demo's recorded data)")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--episodes", type=int, default=10, help="per task")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--rows", default=",".join(ROWS), help="comma-separated subset of " + ", ".join(ROWS))
     p.add_argument("--report", type=Path, default=REPO / "bench" / "REPRODUCTION.md")
+    p.add_argument("--quick", action="store_true", help="tiny data and model: a smoke test of the script")
     args = p.parse_args()
     rows = args.rows.split(",")
     unknown = [r for r in rows if r not in ROWS]
@@ -217,14 +233,18 @@ def main() -> int:
     sys.path.insert(0, str(REPO / "bench"))
     from report import cpu_model
 
-    meta = {"cpu": cpu_model(), "steps": args.steps, "episodes": args.episodes}
+    meta = {"cpu": cpu_model(), "steps": args.steps, "episodes": args.episodes,
+            "tasks": len((QUICK if args.quick else FULL).tasks)}
 
     def write(res: dict) -> None:
         args.report.write_text(markdown(res, meta))
         (args.out / "results.json").write_text(json.dumps(res, indent=1))
         print(f"\nwrote {args.report}", flush=True)
 
-    Repro(args.out, args.seeds, args.steps, args.episodes, args.workers).run(rows, write)
+    args.out.mkdir(parents=True, exist_ok=True)
+    repro = Repro(args.out, args.seeds, args.steps, args.episodes, args.workers, args.quick)
+    meta.update(preset=repro.base["preset"], batch=repro.base["batch_size"], lr=repro.base["lr"])
+    repro.run(rows, write)
     return 0
 
 
