@@ -115,7 +115,9 @@ def suggest_config(found: dict) -> dict | None:
     cameras = {_camera_name(t, taken): {"topic": t} for t in sorted(images)}
     rates = [r["rate_hz"] for r in images.values() if r["rate_hz"]]
     rate = max(1, int(round(min(rates) / 2))) if rates else 10
-    joint_topics = {t: r for t, r in topics.items() if r.get("joints") and r["count"]}
+    # measured joint states before commanded ones (/command/..., /cmd_...): the state is what the robot reports
+    joint_topics = dict(sorted(((t, r) for t, r in topics.items() if r.get("joints") and r["count"]),
+                               key=lambda tr: (bool(re.search(r"command|cmd|target|goal", tr[0], re.I)), tr[0])))
     config = {"embodiment": "franka_fr3_joint", "rate_hz": rate,
               "time": "header" if all(r["header_stamps"] for r in images.values()) else "log",
               "tolerance_ms": 50, "instruction": _instruction(found),

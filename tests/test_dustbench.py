@@ -279,3 +279,13 @@ def test_failed_demos_are_not_kept(tmp_path, capsys, monkeypatch):
                      "--episodes", "1"]) == 0
     assert json.loads(capsys.readouterr().out)["failed"] == [{"task": "press_button", "seed": 0}]
     assert not list(tmp_path.glob("*.mcap")) and not list(tmp_path.glob(".*"))
+
+
+def test_probe_suggests_the_measured_joint_states_not_the_commands(tmp_path, capsys):
+    from dustdata.probe import probe_one, suggest_config
+
+    assert cli.main(["record", "--out", str(tmp_path), "--kind", "mcap", "--tasks", "press_button",
+                     "--episodes", "1"]) == 0
+    found = probe_one(next(tmp_path.glob("*.mcap")), "mcap")
+    assert {"/joint_states", "/command/joints"} <= set(found["topics"])
+    assert suggest_config(found)["state"][0]["topic"] == "/joint_states"
