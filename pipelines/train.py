@@ -10,7 +10,8 @@ betas 0.95/0.999, eps 1e-8, weight decay 1e-5 except biases and norms), cosine s
 warmup. Every `ckpt_every` steps a checkpoint (pipelines/checkpoint.py) holds the weights, EMA,
 optimizer, scheduler, the loss-noise RNG and the data position, so `--resume` continues a killed
 run with the losses the unbroken run would have had. The run folder gets `run.json` (config,
-dataset manifest hashes, model size), `metrics.jsonl`, `loss.png` and `summary.json`.
+dataset manifest hashes, model size), `metrics.jsonl`, `loss.png`, `summary.json`, and `tb/`
+(TensorBoard) when the tensorboard package is installed.
 """
 from __future__ import annotations
 
@@ -256,6 +257,7 @@ class Trainer:
         it = iter(self.loader)
         from dustdata.progress import progress
 
+        board = tensorboard(self.out) if self.main else None
         with progress(f"{cfg.stage} {cfg.model}", cfg.steps - self.step, "steps") as bar, \
                 (open(metrics_path, "a") if self.main else nullcontext()) as metrics:
             while self.step < cfg.steps:
@@ -264,11 +266,17 @@ class Trainer:
                 if self.main:
                     metrics.write(json.dumps(m) + "\n")
                     metrics.flush()
+                    if board is not None:
+                        for k, v in m.items():
+                            if k not in ("step", "samples"):
+                                board.add_scalar(k, v, m["step"])
                     if self.step % cfg.log_every == 0 or self.step == cfg.steps:
                         print(self._line(m), file=sys.stderr, flush=True)
                     bar.advance()
                 if self.step % cfg.ckpt_every == 0 or self.step == cfg.steps:
                     self.save()
+        if board is not None:
+            board.close()
         return self._finish()
 
     def _line(self, m: dict) -> str:
@@ -313,6 +321,15 @@ class Trainer:
 
 class CheckpointMismatch(TrainError):
     pass
+
+
+def tensorboard(out: Path):
+    """A SummaryWriter into out/tb when the tensorboard package is installed, else None."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(out / "tb"))
 
 
 def plot_losses(metrics: Path, png: Path) -> None:

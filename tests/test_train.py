@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -164,3 +165,18 @@ def test_two_cpu_ranks_under_torchrun(data, tmp_path):
     assert r0["params_sha256"] == r1["params_sha256"], "DDP ranks' weights diverged"
     assert set(r0["first_keys"]).isdisjoint(r1["first_keys"]), "both ranks read the same samples"
     assert [c.name for c in checkpoint.checkpoints(tmp_path / "run")] == ["ckpt-0000003"]
+
+
+def test_a_corrupt_shard_mid_training_is_skipped_counted_and_training_goes_on(data, tmp_path):
+    import shutil
+
+    root = tmp_path / "franka"
+    shutil.copytree(data.franka, root)
+    bad = root / "shards" / "shard-000001.tar"
+    bad.write_bytes(bad.read_bytes()[:5000])
+    cfg = config(tmp_path, [root], steps=8)
+    Trainer(cfg).fit()
+    rows = metrics(Path(cfg.out))
+    assert [r["step"] for r in rows] == list(range(1, 9)) and all(math.isfinite(r["loss"]) for r in rows)
+    assert rows[-1]["corrupt_shards"] >= 1
+    assert json.loads((Path(cfg.out) / "summary.json").read_text())["corrupt_shards"] >= 1
