@@ -128,9 +128,11 @@ def test_episode_split_over_two_shards(ds, shardtools, capsys):
 
 def test_unknown_embodiment_and_empty_episode_at_convert(tmp_path, capsys):
     code, out = cli(capsys, "convert", "synthetic", "-o", str(tmp_path / "x"), "--embodiment", "franka")
-    assert code == 2 and out.strip().splitlines() == [
-        "dustdata: error: unknown embodiment 'franka': use one of franka_fr3_joint, gr1_fourier, "
-        "human_hands_fourier, video_only, widowx_bridge or a path to an embodiment JSON file"]
+    import schemas
+
+    names = ", ".join(sorted(schemas.registered_embodiments()))
+    assert "franka_fr3_joint" in names and code == 2 and out.strip().splitlines() == [
+        f"dustdata: error: unknown embodiment 'franka': use one of {names} or a path to an embodiment JSON file"]
     code, out = cli(capsys, "convert", "synthetic", "-o", str(tmp_path / "y"), "--frames", "0")
     assert code == 2 and len(out.strip().splitlines()) == 1 and "at least one sample" in out
     assert not (tmp_path / "y" / "manifest.json").exists()
