@@ -42,6 +42,10 @@ class TrainError(RuntimeError):
     """Training stopped on a fault (NaN loss, an incompatible init_from); one line with the step."""
 
 
+class CheckpointMismatch(TrainError):
+    """init_from or --resume names a checkpoint of another model or configuration."""
+
+
 class LossModule(torch.nn.Module):
     """The model's loss as `forward`, so DDP (which hooks forward) and torch.compile wrap it."""
 
@@ -317,10 +321,6 @@ class Trainer:
             (self.out / "summary.json").write_text(json.dumps(summary, indent=1))
             plot_losses(self.out / "metrics.jsonl", self.out / "loss.png")
         return summary
-
-
-class CheckpointMismatch(TrainError):
-    pass
 
 
 def tensorboard(out: Path):
