@@ -58,6 +58,7 @@ from dustdata.samples import decode_jpeg, decode_npy
 from dustdata.shards.manifest import DatasetError
 from dustdata.shards.reader import Dataset, ErrorPolicy
 from pipelines.condition import EMBEDDED_GRID, ConditionLayout, build_condition, pool_grid
+from pipelines.normalize import Normalizer, combine
 
 log = logging.getLogger(__name__)
 
@@ -70,107 +71,6 @@ VISION_KEYS = ("name", "weights_sha256", "dim", "pooling", "tokens", "input_size
 
 class LoaderError(ValueError):
     """A mixture or a loader setting is refused; one line naming the dataset and what to run."""
-
-
-# -- normalization ------------------------------------------------------------------------------------
-
-
-def _affine(mode: str, s: dict, i: int) -> tuple[float, float]:
-    """(offset, scale) of one dimension."""
-    if mode == "binary":
-        return 0.5, 0.5
-    if mode == "none":
-        return 0.0, 1.0
-    if mode == "mean_std":
-        offset, scale = s["mean"][i], s["std"][i]
-    else:
-        lo, hi = (s["min"][i], s["max"][i]) if mode == "min_max" else (s["q01"][i], s["q99"][i])
-        offset, scale = (hi + lo) / 2, (hi - lo) / 2
-    # A constant dimension keeps scale 1: it maps to 0, and back to itself.
-    return float(offset), float(scale) if scale > 1e-8 else 1.0
-
-
-def _combine(parts: list[dict]) -> dict:
-    """One embodiment's statistics over several datasets: exact count, mean, std, min and max; for the
-    quantiles their envelope (exact ones need the values: merge the datasets and run `dustdata stats`)."""
-    if len(parts) == 1:
-        return parts[0]
-    n = np.array([p["count"] for p in parts], np.float64)[:, None]
-    mean, std = np.array([p["mean"] for p in parts]), np.array([p["std"] for p in parts])
-    m = (n * mean).sum(0) / n.sum()
-    var = (n * (std ** 2 + mean ** 2)).sum(0) / n.sum() - m ** 2
-    return {"count": int(n.sum()), "mean": m.tolist(), "std": np.sqrt(np.maximum(var, 0)).tolist(),
-            "min": np.min([p["min"] for p in parts], 0).tolist(), "max": np.max([p["max"] for p in parts], 0).tolist(),
-            "q01": np.min([p["q01"] for p in parts], 0).tolist(), "q99": np.max([p["q99"] for p in parts], 0).tolist()}
-
-
-class Normalizer:
-    """Per-embodiment affine maps x' = (x - offset) / scale from stats.json, as each field's norm says.
-
-    min_max: [min, max] -> [-1, 1]. q99: [q01, q99] -> [-1, 1], clipped there. mean_std: zero mean, unit
-    std. binary: {0, 1} -> {-1, 1} (the range of the others), and `denormalize_action` maps it back to
-    {0, 1} by sign (a gripper command is open or closed). `to_dict`/`from_dict` is plain JSON.
-    """
-
-    def __init__(self, embodiments: dict[str, dict]):
-        self.embodiments = embodiments
-        self._by = {**embodiments, **{e["id"]: e for e in embodiments.values()}}
-
-    @classmethod
-    def from_stats(cls, specs: dict[str, Embodiment], stats: dict[str, dict]) -> "Normalizer":
-        """specs: name -> Embodiment; stats: name -> {"state": summary, "action": summary} (dustdata.stats)."""
-        out = {}
-        for name, emb in specs.items():
-            entry = {"id": emb.id}
-            for which in ("state", "action"):
-                modes = emb.norm_modes(which)
-                maps = [_affine(m, stats[name][which], i) for i, m in enumerate(modes)] if modes else []
-                entry[which] = {"norm": modes, "offset": [o for o, _ in maps], "scale": [s for _, s in maps]}
-            out[name] = entry
-        return cls(out)
-
-    def to_dict(self) -> dict:
-        return {"embodiments": self.embodiments}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "Normalizer":
-        return cls(d["embodiments"])
-
-    def _params(self, embodiment: str | int, which: str) -> dict:
-        if embodiment not in self._by:
-            raise KeyError(f"no normalization for embodiment {embodiment!r} (has {', '.join(self.embodiments)})")
-        return self._by[embodiment][which]
-
-    def normalize(self, embodiment: str | int, state: np.ndarray, action: np.ndarray | None = None):
-        """-> (state', action') float32; state [..., d_s], action [..., k, d_a] (None passes through)."""
-        out = []
-        for which, x in (("state", state), ("action", action)):
-            p = self._params(embodiment, which)
-            x = None if x is None else np.asarray(x, np.float32)
-            if x is not None and x.shape[-1] != len(p["offset"]):
-                raise ValueError(f"embodiment {embodiment!r}: {which} has {x.shape[-1]} dims, "
-                                 f"expected {len(p['offset'])}")
-            out.append(None if x is None else self._forward(p, x))
-        return tuple(out)
-
-    @staticmethod
-    def _forward(p: dict, x: np.ndarray) -> np.ndarray:
-        y = (x - np.asarray(p["offset"], np.float32)) / np.asarray(p["scale"], np.float32)
-        clip = np.array([m == "q99" for m in p["norm"]], bool)
-        y[..., clip] = np.clip(y[..., clip], -1.0, 1.0)
-        return y
-
-    def denormalize_action(self, embodiment: str | int, action: np.ndarray) -> np.ndarray:
-        """Normalized action [..., d] (d >= d_a: padding dims are dropped) -> [..., d_a] in the robot's units."""
-        p = self._params(embodiment, "action")
-        a = np.asarray(action, np.float32)
-        if a.shape[-1] < len(p["offset"]):
-            raise ValueError(f"embodiment {embodiment!r}: action has {a.shape[-1]} dims, expected {len(p['offset'])}")
-        a = a[..., :len(p["offset"])]
-        x = a * np.asarray(p["scale"], np.float32) + np.asarray(p["offset"], np.float32)
-        binary = np.array([m == "binary" for m in p["norm"]], bool)
-        x[..., binary] = (a[..., binary] > 0).astype(np.float32)
-        return x
 
 
 # -- the mixture ---------------------------------------------------------------------------------------
@@ -390,7 +290,7 @@ def _normalizer(datasets: list[_Dataset], embodiments: dict[str, Embodiment]) ->
                     raise LoaderError(f"{d.stats}: no {which} statistics of {dims} dims for embodiment {name}; "
                                       f"re-run `dustdata stats {d.root}`")
             found.setdefault(name, []).append(entry)
-    joined = {n: {w: _combine([e[w] for e in entries]) for w in ("state", "action") if embodiments[n].dim_names(w)}
+    joined = {n: {w: combine([e[w] for e in entries]) for w in ("state", "action") if embodiments[n].dim_names(w)}
               for n, entries in found.items()}
     return Normalizer.from_stats(embodiments, {n: joined.get(n, {}) for n in embodiments})
 

@@ -20,7 +20,7 @@ import torch
 from dust_model import DustConfig, build
 from pipelines import checkpoint
 from pipelines.condition import ConditionLayout, build_condition
-from pipelines.data import Normalizer
+from pipelines.normalize import Normalizer
 
 
 class PolicyError(ValueError):

@@ -190,12 +190,12 @@ def test_normalizer_round_trips_every_norm_kind_and_serialises():
 
 
 def test_statistics_of_one_embodiment_in_several_datasets_join_exactly_where_they_can():
-    from pipelines.data import _combine
+    from pipelines.normalize import combine
 
     values = np.random.default_rng(1).normal(2.0, 3.0, (900, 3))
     names = ["a", "b", "c"]
     whole = dstats.summarize(values, names)
-    joint = _combine([dstats.summarize(values[:100], names), dstats.summarize(values[100:], names)])
+    joint = combine([dstats.summarize(values[:100], names), dstats.summarize(values[100:], names)])
     for key in ("mean", "std", "min", "max"):
         np.testing.assert_allclose(joint[key], whole[key], rtol=1e-9)
     assert (np.array(joint["q01"]) <= whole["q01"]).all() and (np.array(joint["q99"]) >= whole["q99"]).all()
