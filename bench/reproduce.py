@@ -176,8 +176,8 @@ def markdown(res: dict, meta: dict) -> str:
              f"comes from its runs. Training: preset `{meta['preset']}`, {meta['steps']} steps, batch {meta['batch']}, "
              f"lr {meta['lr']}, the same data "
              f"for every row of a table; evaluation: {meta['episodes']} episodes per task x {meta['tasks']} tasks of "
-             f"`dustbench_cartesian`, N_A = 4, exec horizon 4. Cells: mean success over seeds "
-             f"[95% t-interval half-width], n = number of seeds finished.", ""]
+             f"`dustbench_cartesian`, N_A = 4, exec horizon 4. Cells: mean success (%) over seeds "
+             f"[95% t-interval half-width, shown from 2 seeds on], n = number of seeds finished.", ""]
     titles = {"main": "1. DUST vs GR00T-style DiT vs FLARE (paper Tables 1-3)",
               "ablation": "2. Ablations (paper Table 6a)",
               "scaling": "3. Test-time scaling: asynchronous vs synchronous (paper Table 4 and appendix)",
@@ -197,7 +197,7 @@ def markdown(res: dict, meta: dict) -> str:
                     cells.append("-")
                     continue
                 m, h = t95([e[c] for e in evals])
-                cells.append(f"{100 * m:.1f} [±{100 * h:.1f}]")
+                cells.append(f"{100 * m:.1f}" + (f" [±{100 * h:.1f}]" if len(evals) > 1 else ""))
             lines.append(f"| {name} | {len(evals)} | " + " | ".join(cells) +
                          f" | {np.mean([e['latency_ms'] for e in evals]):.1f} | {np.mean([e['nfe'] for e in evals]):.0f} |")
         lines.append("")
@@ -209,7 +209,7 @@ def markdown(res: dict, meta: dict) -> str:
                   "| noise level | n | MSE |", "|---|---|---|"]
         for level in NOISE_LEVELS:
             m, h = t95([e[str(level)] for e in evals])
-            lines.append(f"| {level} | {len(evals)} | {m:.4f} [±{h:.4f}] |")
+            lines.append(f"| {level} | {len(evals)} | {m:.4f}" + (f" [±{h:.4f}]" if len(evals) > 1 else "") + " |")
         lines.append("")
     return "\n".join(lines)
 
@@ -225,6 +225,7 @@ def main() -> int:
     p.add_argument("--rows", default=",".join(ROWS), help="comma-separated subset of " + ", ".join(ROWS))
     p.add_argument("--report", type=Path, default=REPO / "bench" / "REPRODUCTION.md")
     p.add_argument("--quick", action="store_true", help="tiny data and model: a smoke test of the script")
+    p.add_argument("--report-only", action="store_true", help="rewrite the report from OUT/results.json")
     args = p.parse_args()
     rows = args.rows.split(",")
     unknown = [r for r in rows if r not in ROWS]
@@ -244,6 +245,9 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     repro = Repro(args.out, args.seeds, args.steps, args.episodes, args.workers, args.quick)
     meta.update(preset=repro.base["preset"], batch=repro.base["batch_size"], lr=repro.base["lr"])
+    if args.report_only:   # the same --steps/--episodes as the runs, for the header
+        args.report.write_text(markdown(json.loads((args.out / "results.json").read_text()), meta))
+        return 0
     repro.run(rows, write)
     return 0
 
