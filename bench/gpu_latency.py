@@ -46,7 +46,7 @@ def main() -> None:
         batch = {k: v.cuda() for k, v in batch_for(cfg, 1, 96).items()}
         row = {"params": parameter_count(model)}
 
-        def sample():
+        def sample(model=model, batch=batch):
             with torch.inference_mode(), torch.autocast("cuda", torch.bfloat16):
                 model.sample(batch, steps=4)
         row["eager_bf16_ms"] = timed(sample, 20)
@@ -61,7 +61,7 @@ def main() -> None:
         opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
         big = {k: v.cuda() for k, v in batch_for(cfg, 32, 96).items()}
 
-        def train():
+        def train(model=model, opt=opt, big=big):
             with torch.autocast("cuda", torch.bfloat16):
                 total, _ = model.loss(big)
             total.backward()

@@ -118,7 +118,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.model = build(cfg.model, self.model_cfg).to(self.device)
         self.embodiment_ids = sorted(e["id"] for e in info["embodiments"].values())
-        self.trained_ids = sorted(set(self.embodiment_ids))
+        self.trained_ids = list(self.embodiment_ids)
         self.step, self.start_batch = 0, 0
         self.generator = torch.Generator(self.device).manual_seed(cfg.seed * 1000 + self.rank)
         self.opt = torch.optim.AdamW(param_groups(self.model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas),

@@ -5,7 +5,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from dust_model import MODELS, build, flow, parameter_count, preset, sampling
+from dust_model import MODELS, build, flow, parameter_count, preset
 
 TINY = preset("tiny")
 DUAL = ("dust", "dit_decoupled", "mmdit_joint")
