@@ -251,14 +251,17 @@ def test_sampling_modes():
         model.sample(dict(batch, embodiment=torch.tensor([1, 9, 1])))
 
 
-def train(model, make, steps: int, lr: float = 3e-3, seed: int = 0):
+def train(model, make, steps: int, lr: float = 3e-3, seed: int = 0, cosine: bool = False):
     opt = torch.optim.AdamW(model.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps) if cosine else None
     g = torch.Generator().manual_seed(seed)
     for step in range(steps):
         total, _ = model.loss(make(g), generator=g)
         opt.zero_grad()
         total.backward()
         opt.step()
+        if sched is not None:
+            sched.step()
     return model.eval()
 
 
@@ -276,7 +279,9 @@ def test_flow_matching_reproduces_a_2d_mixture():
         batch["action"] = (means[comp] + 0.15 * torch.randn(b, 2, generator=g))[:, None]
         return batch
 
-    model = train(seeded("groot_dit", cfg), make, steps=450)
+    # 800 steps with a cosine decay: weight errors <= 0.035 and mean errors <= 0.07 over 3 seeds and 1 or 2
+    # threads when I checked; 450 constant-lr steps left 0.08 on another CPU (the run is sensitive to kernels)
+    model = train(seeded("groot_dit", cfg), make, steps=800, cosine=True)
     out = model.sample(make(torch.Generator().manual_seed(9), b=1500), steps=16,
                        generator=torch.Generator().manual_seed(4))["action"][:, 0]
     nearest = torch.cdist(out, means).argmin(1)
