@@ -177,7 +177,9 @@ def markdown(res: dict, meta: dict) -> str:
              f"lr {meta['lr']}, the same data "
              f"for every row of a table; evaluation: {meta['episodes']} episodes per task x {meta['tasks']} tasks of "
              f"`dustbench_cartesian`, N_A = 4, exec horizon 4. Cells: mean success (%) over seeds "
-             f"[95% t-interval half-width, shown from 2 seeds on], n = number of seeds finished.", ""]
+             f"[95% t-interval half-width, shown from 2 seeds on], n = number of seeds finished. "
+             f"What these figures do and do not show, and the probes behind that reading: bench/RESULTS.md, "
+             f"\"DustBench reproduction: reading the figures\".", ""]
     titles = {"main": "1. DUST vs GR00T-style DiT vs FLARE (paper Tables 1-3)",
               "ablation": "2. Ablations (paper Table 6a)",
               "scaling": "3. Test-time scaling: asynchronous vs synchronous (paper Table 4 and appendix)",
