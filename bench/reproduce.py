@@ -5,7 +5,8 @@
 Same data and training budget (steps, batch, preset `small`) for every row; each row is trained
 with --seeds seeds; success rates are the mean over seeds with a 95% t-interval. Resumable: a
 finished run or evaluation is skipped, so the tables accumulate over several invocations, and
-REPRODUCTION.md is rewritten after every row of every seed with what has finished.
+REPRODUCTION.md is rewritten after every row of every seed with what has finished;
+`--report-only` gathers every finished run under OUT without training or evaluating anything.
 
 Rows (paper tables in brackets):
   main        dust vs groot_dit vs flare, trained on the robot demos                 [Tables 1-3]
@@ -39,6 +40,17 @@ T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228]  
 NOISE_LEVELS = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)
 
 
+def final_action_loss(run: Path, fraction: float = 0.2) -> float | None:
+    """The mean logged action flow loss over the last `fraction` of a run's steps (per-batch values)."""
+    path = run / "metrics.jsonl"
+    if not path.exists():
+        return None
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if "loss_action" in r]
+    tail = rows[-max(1, int(len(rows) * fraction)):] if rows else []
+    return float(np.mean([r["loss_action"] for r in tail])) if tail else None
+
+
 def t95(values: list[float]) -> tuple[float, float]:
     """Mean and the half-width of a 95% t-interval (0 for a single value)."""
     v = np.asarray(values, float)
@@ -48,8 +60,10 @@ def t95(values: list[float]) -> tuple[float, float]:
 
 
 class Repro:
-    def __init__(self, out: Path, seeds: int, steps: int, episodes: int, workers: int, quick: bool = False):
+    def __init__(self, out: Path, seeds: int, steps: int, episodes: int, workers: int, quick: bool = False,
+                 collect: bool = False):
         self.out, self.seeds, self.steps, self.episodes, self.workers = out, list(range(seeds)), steps, episodes, workers
+        self.collect = collect   # only gather what earlier runs finished: no data, training or evaluation
         self.sizes = QUICK if quick else FULL
         self.base = tomllib.loads((CONFIGS / "demo_joint.toml").read_text())
         if quick:
@@ -59,34 +73,44 @@ class Repro:
         s = self.sizes
         srcs = {**sources(s), "robot_few": Source("mcap", ROBOT, min(FEW, s.robot_episodes), 30_000),
                 "arm": Source("mcap", "dustbench_arm", s.robot_episodes, 40_000)}
+        if self.collect:
+            return {name: self.out / "data" / name for name in srcs}
         return prepare(self.out, s, srcs)
 
     def train(self, name: str, seed: int, data: list[dict], model: str = "dust", stage: str = "finetune",
-              init_from: str = "") -> Path:
+              init_from: str | None = "") -> Path | None:
+        """The finished run (None: collecting and it is not finished, or its init_from is not)."""
         from pipelines.config import load
         from pipelines.train import Trainer
 
         run = self.out / "runs" / f"{name}-s{seed}"
         if (run / "summary.json").exists():
             return run
+        if self.collect or init_from is None:
+            return None
         cfg = load(base={**self.base, "out": str(run), "model": model, "stage": stage, "init_from": init_from,
                          "steps": self.steps, "seed": seed, "data": data, "log_every": 100})
         print(f"\n== train {run.name}: {model}, {stage}, {self.steps} steps", flush=True)
         Trainer(cfg, resume=True).fit()
         return run
 
-    def eval(self, run: Path, tag: str, n_a: int = 4, q: int = 1, zero_vision: bool = False) -> dict:
+    def eval(self, run: Path | None, tag: str, n_a: int = 4, q: int = 1, zero_vision: bool = False) -> dict | None:
         from pipelines.evaluate import evaluate
 
+        if run is None:
+            return None
         out = self.out / "eval" / run.name / tag
         if not (out / "results.json").exists():
+            if self.collect:
+                return None
             print(f"\n== eval {run.name} {tag}", flush=True)
             evaluate(run, tasks=self.sizes.tasks, embodiment=ROBOT, episodes=self.episodes, seeds=(0,), n_a=n_a, qs=(q,),
                      zero_vision=zero_vision, workers=self.workers, out=out)
         results = json.loads((out / "results.json").read_text())
         row = results["settings"][-1]   # the zero-vision row comes after the joint one
         return {"overall": row["overall"]["rate"], **{c: v["rate"] for c, v in row["categories"].items()},
-                "latency_ms": row["latency_ms"]["mean"], "nfe": row["mean_nfe"]}
+                "latency_ms": row["latency_ms"]["mean"], "nfe": row["mean_nfe"],
+                "train_action_loss": final_action_loss(run)}
 
     def noise_mse(self, run: Path, held_out: Path) -> dict:
         """Inverse dynamics on held-out batches: the true future, mixed with noise, held clean (tau_o = 1)."""
@@ -96,9 +120,13 @@ class Repro:
         from pipelines import checkpoint
         from pipelines.data import MixtureSpec, make_loader
 
+        if run is None:
+            return None
         path = self.out / "eval" / run.name / "noise_mse.json"
         if path.exists():
             return json.loads(path.read_text())
+        if self.collect:
+            return None
         ckpt = checkpoint.resolve(run)
         meta = checkpoint.load_meta(ckpt)
         model = build(meta["model"], DustConfig.from_dict(meta["model_config"])).eval()
@@ -122,51 +150,47 @@ class Repro:
         return out
 
     def run(self, rows: list[str], on_progress=lambda res: None) -> dict:
-        """Seeds outermost, so the first seed covers every row first; on_progress(res) after each row."""
+        """Seeds outermost, so the first seed covers every row first; on_progress(res) after each row.
+
+        A seed enters a table only with every entry of that table, so a table's rows share their seeds.
+        """
         data = self.data()
         robot, few = [{"path": str(data["robot"])}], [{"path": str(data["robot_few"])}]
         res: dict = {r: {} for r in rows}
+
+        def add(row: str, entries: dict) -> None:
+            if all(v is not None for v in entries.values()):
+                for name, value in entries.items():
+                    res[row].setdefault(name, []).append(value)
+            on_progress(res)
+
         for seed in self.seeds:
             dust = self.train("dust-robot", seed, robot)
-            if "main" in rows or "ablation" in rows:
-                models = (["dust", "groot_dit", "flare"] if "main" in rows else []) + \
-                         (["dit_decoupled", "mmdit_joint"] if "ablation" in rows else [])
-                for m in models:
-                    run = dust if m == "dust" else self.train(f"{m}-robot", seed, robot, model=m)
-                    for r in ("main", "ablation"):
-                        if r in rows and (m == "dust" or m in (("groot_dit", "flare") if r == "main"
-                                                               else ("dit_decoupled", "mmdit_joint"))):
-                            res[r].setdefault(m, []).append(self.eval(run, "default"))
-            on_progress(res)
+            for row, others in (("main", ("groot_dit", "flare")), ("ablation", ("dit_decoupled", "mmdit_joint"))):
+                if row in rows:
+                    add(row, {"dust": self.eval(dust, "default"),
+                              **{m: self.eval(self.train(f"{m}-robot", seed, robot, model=m), "default")
+                                 for m in others}})
             if "scaling" in rows:
-                for n_o in (4, 16, 32):
-                    res["scaling"].setdefault(f"async N_A=4 N_o={n_o}", []).append(
-                        self.eval(dust, f"async-{n_o}", n_a=4, q=n_o // 4))
-                    res["scaling"].setdefault(f"sync N_A=N_o={n_o}", []).append(
-                        self.eval(dust, f"sync-{n_o}", n_a=n_o, q=1))
-            on_progress(res)
+                add("scaling", {name: value for n_o in (4, 16, 32) for name, value in (
+                    (f"async N_A=4 N_o={n_o}", self.eval(dust, f"async-{n_o}", n_a=4, q=n_o // 4)),
+                    (f"sync N_A=N_o={n_o}", self.eval(dust, f"sync-{n_o}", n_a=n_o, q=1)))})
             if "zero_vision" in rows:
-                res["zero_vision"].setdefault("default (4 vision steps)", []).append(self.eval(dust, "default"))
-                res["zero_vision"].setdefault("zero vision steps", []).append(self.eval(dust, "zero-vision",
-                                                                                          zero_vision=True))
-            on_progress(res)
+                add("zero_vision", {"default (4 vision steps)": self.eval(dust, "default"),
+                                    "zero vision steps": self.eval(dust, "zero-vision", zero_vision=True)})
             if "pretrain" in rows:
                 pre = self.train("pretrain-video", seed, [{"path": str(data["video"])}], stage="pretrain")
-                res["pretrain"].setdefault("video pretrain + few demos", []).append(
-                    self.eval(self.train("dust-few-pretrained", seed, few, init_from=str(pre)), "default"))
-                res["pretrain"].setdefault("few demos alone", []).append(
-                    self.eval(self.train("dust-few", seed, few), "default"))
-            on_progress(res)
+                add("pretrain", {
+                    "video pretrain + few demos":
+                        self.eval(self.train("dust-few-pretrained", seed, few, init_from=pre and str(pre)), "default"),
+                    "few demos alone": self.eval(self.train("dust-few", seed, few), "default")})
             if "joint" in rows:
                 mix = [{"path": str(data["robot"]), "weight": 2.0}, {"path": str(data["arm"]), "weight": 1.0},
                        {"path": str(data["human"]), "weight": 1.0}]
-                res["joint"].setdefault("robot alone", []).append(self.eval(dust, "default"))
-                res["joint"].setdefault("robot + arm + human", []).append(
-                    self.eval(self.train("dust-joint", seed, mix), "default"))
-            on_progress(res)
+                add("joint", {"robot alone": self.eval(dust, "default"),
+                              "robot + arm + human": self.eval(self.train("dust-joint", seed, mix), "default")})
             if "noise_mse" in rows:
-                res["noise_mse"].setdefault("dust", []).append(self.noise_mse(dust, data["robot_few"]))
-            on_progress(res)
+                add("noise_mse", {"dust": self.noise_mse(dust, data["robot_few"])})
         return res
 
 
@@ -177,7 +201,8 @@ def markdown(res: dict, meta: dict) -> str:
              f"lr {meta['lr']}, the same data "
              f"for every row of a table; evaluation: {meta['episodes']} episodes per task x {meta['tasks']} tasks of "
              f"`dustbench_cartesian`, N_A = 4, exec horizon 4. Cells: mean success (%) over seeds "
-             f"[95% t-interval half-width, shown from 2 seeds on], n = number of seeds finished. "
+             f"[95% t-interval half-width, shown from 2 seeds on], n = number of seeds finished; train action loss: "
+             f"the mean logged action flow-matching loss over the last 20% of training steps. "
              f"What these figures do and do not show, and the probes behind that reading: bench/RESULTS.md, "
              f"\"DustBench reproduction: reading the figures\".", ""]
     titles = {"main": "1. DUST vs GR00T-style DiT vs FLARE (paper Tables 1-3)",
@@ -190,8 +215,8 @@ def markdown(res: dict, meta: dict) -> str:
         if not res.get(row):
             continue
         cols = ["overall", "pick_place", "open_close", "other"]
-        lines += [f"## {title}", "", "| | n | " + " | ".join(cols) + " | ms/call | nfe |",
-                  "|---|---|" + "---|" * (len(cols) + 2)]
+        lines += [f"## {title}", "", "| | n | " + " | ".join(cols) + " | ms/call | nfe | train action loss |",
+                  "|---|---|" + "---|" * (len(cols) + 3)]
         for name, evals in res[row].items():
             cells = []
             for c in cols:
@@ -200,8 +225,11 @@ def markdown(res: dict, meta: dict) -> str:
                     continue
                 m, h = t95([e[c] for e in evals])
                 cells.append(f"{100 * m:.1f}" + (f" [±{100 * h:.1f}]" if len(evals) > 1 else ""))
+            losses = [e["train_action_loss"] for e in evals if e.get("train_action_loss") is not None]
+            loss = f"{np.mean(losses):.4f}" if losses else "-"
             lines.append(f"| {name} | {len(evals)} | " + " | ".join(cells) +
-                         f" | {np.mean([e['latency_ms'] for e in evals]):.1f} | {np.mean([e['nfe'] for e in evals]):.0f} |")
+                         f" | {np.mean([e['latency_ms'] for e in evals]):.1f} | {np.mean([e['nfe'] for e in evals]):.0f}"
+                         f" | {loss} |")
         lines.append("")
     if res.get("noise_mse"):
         evals = res["noise_mse"]["dust"]
@@ -227,7 +255,9 @@ def main() -> int:
     p.add_argument("--rows", default=",".join(ROWS), help="comma-separated subset of " + ", ".join(ROWS))
     p.add_argument("--report", type=Path, default=REPO / "bench" / "REPRODUCTION.md")
     p.add_argument("--quick", action="store_true", help="tiny data and model: a smoke test of the script")
-    p.add_argument("--report-only", action="store_true", help="rewrite the report from OUT/results.json")
+    p.add_argument("--report-only", action="store_true",
+                   help="collect the finished runs and evaluations under OUT (training or evaluating nothing) "
+                        "and rewrite OUT/results.json and the report")
     args = p.parse_args()
     rows = args.rows.split(",")
     unknown = [r for r in rows if r not in ROWS]
@@ -245,12 +275,9 @@ def main() -> int:
         print(f"\nwrote {args.report}", flush=True)
 
     args.out.mkdir(parents=True, exist_ok=True)
-    repro = Repro(args.out, args.seeds, args.steps, args.episodes, args.workers, args.quick)
+    repro = Repro(args.out, args.seeds, args.steps, args.episodes, args.workers, args.quick, args.report_only)
     meta.update(preset=repro.base["preset"], batch=repro.base["batch_size"], lr=repro.base["lr"])
-    if args.report_only:   # the same --steps/--episodes as the runs, for the header
-        args.report.write_text(markdown(json.loads((args.out / "results.json").read_text()), meta))
-        return 0
-    repro.run(rows, write)
+    write(repro.run(rows, write if not args.report_only else lambda res: None))
     return 0
 
 

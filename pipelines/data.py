@@ -686,8 +686,9 @@ def make_loader(spec: MixtureSpec, batch_size: int = 32, *, num_workers: int = 2
                            shuffle=shuffle)
     return DataLoader(stream, batch_size=None, num_workers=num_workers,
                       pin_memory=torch.cuda.is_available() if pin_memory is None else pin_memory,
-                      prefetch_factor=prefetch_factor if num_workers else None,
-                      persistent_workers=num_workers > 0)
+                      prefetch_factor=prefetch_factor if num_workers else None)
+    # not persistent_workers: the stream is endless and iterated once, and a persistent loader keeps its
+    # workers (and their blocks) alive as long as the loader, which leaked them across trainings in one process
 
 
 def loader_state(loader: DataLoader, batches_consumed: int) -> dict:

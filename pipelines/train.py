@@ -279,6 +279,7 @@ class Trainer:
                     bar.advance()
                 if self.step % cfg.ckpt_every == 0 or self.step == cfg.steps:
                     self.save()
+        del it   # shuts the loader's workers down now, not when the trainer is collected
         if board is not None:
             board.close()
         return self._finish()

@@ -180,3 +180,13 @@ def test_a_corrupt_shard_mid_training_is_skipped_counted_and_training_goes_on(da
     assert [r["step"] for r in rows] == list(range(1, 9)) and all(math.isfinite(r["loss"]) for r in rows)
     assert rows[-1]["corrupt_shards"] >= 1
     assert json.loads((Path(cfg.out) / "summary.json").read_text())["corrupt_shards"] >= 1
+
+
+def test_the_loader_workers_end_with_fit(data, tmp_path):
+    """bench/reproduce.py trains many runs in one process: each fit's DataLoader workers must not outlive it."""
+    import multiprocessing
+
+    before = set(multiprocessing.active_children())
+    trainer = Trainer(config(tmp_path, [data.franka], steps=3, num_workers=2))
+    trainer.fit()
+    assert set(multiprocessing.active_children()) <= before   # while the trainer is still referenced
