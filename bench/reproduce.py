@@ -20,6 +20,7 @@ Rows (paper tables in brackets):
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -40,6 +41,7 @@ T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228]  
 NOISE_LEVELS = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)
 
 
+@functools.lru_cache(maxsize=None)   # a run is evaluated by several rows; its metrics are read once
 def final_action_loss(run: Path, fraction: float = 0.2) -> float | None:
     """The mean logged action flow loss over the last `fraction` of a run's steps (per-batch values)."""
     path = run / "metrics.jsonl"
@@ -112,7 +114,7 @@ class Repro:
                 "latency_ms": row["latency_ms"]["mean"], "nfe": row["mean_nfe"],
                 "train_action_loss": final_action_loss(run)}
 
-    def noise_mse(self, run: Path, held_out: Path) -> dict:
+    def noise_mse(self, run: Path | None, held_out: Path) -> dict | None:
         """Inverse dynamics on held-out batches: the true future, mixed with noise, held clean (tau_o = 1)."""
         import torch
 
