@@ -14,6 +14,8 @@ Rows (paper tables in brackets):
   scaling     dust: asynchronous N_o in {4, 16, 32} at N_A = 4 vs synchronous N_A = N_o  [Table 4, appendix]
   pretrain    video pretraining then few demos vs the few demos alone                [Table 5b]
   joint       robot + the second embodiment (arm) + human hands vs robot alone       [Table 5a]
+  joint_matched  (a diagnostic of row 5) the same at matched robot samples: robot alone at
+              half the steps, the joint mixture at twice the steps
   zero_vision zero vision denoising steps vs the default                             [appendix]
   noise_mse   action MSE given the true future embedding plus noise 0..1            [appendix]
 """
@@ -35,7 +37,7 @@ sys.path.insert(0, str(REPO))
 
 from pipelines.demo import CONFIGS, FULL, QUICK, ROBOT, Source, prepare, sources  # noqa: E402
 
-ROWS = ("main", "ablation", "scaling", "pretrain", "joint", "zero_vision", "noise_mse")
+ROWS = ("main", "ablation", "scaling", "pretrain", "joint", "joint_matched", "zero_vision", "noise_mse")
 FEW = 5                                    # demos per task for the few-demo rows
 T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228]   # t quantiles, df 1..10
 NOISE_LEVELS = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)
@@ -80,8 +82,9 @@ class Repro:
         return prepare(self.out, s, srcs)
 
     def train(self, name: str, seed: int, data: list[dict], model: str = "dust", stage: str = "finetune",
-              init_from: str | None = "") -> Path | None:
-        """The finished run (None: collecting and it is not finished, or its init_from is not)."""
+              init_from: str | None = "", steps: int | None = None) -> Path | None:
+        """The finished run (None: collecting and it is not finished, or its init_from is not).
+        steps: of this run (default --steps)."""
         from pipelines.config import load
         from pipelines.train import Trainer
 
@@ -91,8 +94,8 @@ class Repro:
         if self.collect or init_from is None:
             return None
         cfg = load(base={**self.base, "out": str(run), "model": model, "stage": stage, "init_from": init_from,
-                         "steps": self.steps, "seed": seed, "data": data, "log_every": 100})
-        print(f"\n== train {run.name}: {model}, {stage}, {self.steps} steps", flush=True)
+                         "steps": steps or self.steps, "seed": seed, "data": data, "log_every": 100})
+        print(f"\n== train {run.name}: {model}, {stage}, {steps or self.steps} steps", flush=True)
         Trainer(cfg, resume=True).fit()
         return run
 
@@ -186,11 +189,21 @@ class Repro:
                     "video pretrain + few demos":
                         self.eval(self.train("dust-few-pretrained", seed, few, init_from=pre and str(pre)), "default"),
                     "few demos alone": self.eval(self.train("dust-few", seed, few), "default")})
+            mix = [{"path": str(data["robot"]), "weight": 2.0}, {"path": str(data["arm"]), "weight": 1.0},
+                   {"path": str(data["human"]), "weight": 1.0}]   # the robot is half of each batch
             if "joint" in rows:
-                mix = [{"path": str(data["robot"]), "weight": 2.0}, {"path": str(data["arm"]), "weight": 1.0},
-                       {"path": str(data["human"]), "weight": 1.0}]
                 add("joint", {"robot alone": self.eval(dust, "default"),
                               "robot + arm + human": self.eval(self.train("dust-joint", seed, mix), "default")})
+            if "joint_matched" in rows:
+                half, full = self.steps // 2 * self.base["batch_size"], self.steps * self.base["batch_size"]
+                add("joint_matched", {
+                    f"robot alone, {self.steps // 2} steps ({half} robot samples)":
+                        self.eval(self.train("dust-robot-half", seed, robot, steps=self.steps // 2), "default"),
+                    f"robot + arm + human, {self.steps} steps ({half} robot samples)":
+                        self.eval(self.train("dust-joint", seed, mix), "default"),
+                    f"robot alone, {self.steps} steps ({full} robot samples)": self.eval(dust, "default"),
+                    f"robot + arm + human, {2 * self.steps} steps ({full} robot samples)":
+                        self.eval(self.train("dust-joint-double", seed, mix, steps=2 * self.steps), "default")})
             if "noise_mse" in rows:
                 add("noise_mse", {"dust": self.noise_mse(dust, data["robot_few"])})
         return res
@@ -212,12 +225,18 @@ def markdown(res: dict, meta: dict) -> str:
               "scaling": "3. Test-time scaling: asynchronous vs synchronous (paper Table 4 and appendix)",
               "pretrain": f"4. Video pretraining, then {FEW} demos per task (paper Table 5b)",
               "joint": "5. Joint training with the second embodiment and human hands (paper Table 5a)",
+              "joint_matched": "5b. Row 5 at matched robot samples (a diagnostic, not a paper table)",
               "zero_vision": "6. Zero vision denoising steps (appendix)"}
+    notes = {"joint_matched": "The robot is half of each joint batch, so row 5's joint run saw half the robot "
+                              "samples of the robot-alone run. Here each joint run is set beside a robot-alone run "
+                              "that saw as many robot samples; the step counts differ, and a joint run's train "
+                              "action loss averages over its three embodiments "
+                              "(`bench/probe_embodiment_loss.py` splits it)."}
     for row, title in titles.items():
         if not res.get(row):
             continue
         cols = ["overall", "pick_place", "open_close", "other"]
-        lines += [f"## {title}", "", "| | n | " + " | ".join(cols) + " | ms/call | nfe | train action loss |",
+        lines += [f"## {title}", "", *([notes[row], ""] if row in notes else []), "| | n | " + " | ".join(cols) + " | ms/call | nfe | train action loss |",
                   "|---|---|" + "---|" * (len(cols) + 3)]
         for name, evals in res[row].items():
             cells = []
