@@ -177,7 +177,7 @@ def test_fixed_seed_gives_identical_losses():
             opt.zero_grad()
             total.backward()
             opt.step()
-            run.append(float(total))
+            run.append(total.item())
         losses.append(run)
     assert losses[0] == losses[1]
 
