@@ -236,7 +236,8 @@ def markdown(res: dict, meta: dict) -> str:
         if not res.get(row):
             continue
         cols = ["overall", "pick_place", "open_close", "other"]
-        lines += [f"## {title}", "", *([notes[row], ""] if row in notes else []), "| | n | " + " | ".join(cols) + " | ms/call | nfe | train action loss |",
+        lines += [f"## {title}", "", *([notes[row], ""] if row in notes else []),
+                  "| | n | " + " | ".join(cols) + " | ms/call | nfe | train action loss |",
                   "|---|---|" + "---|" * (len(cols) + 3)]
         for name, evals in res[row].items():
             cells = []
