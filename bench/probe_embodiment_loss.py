@@ -36,33 +36,31 @@ def main() -> int:
 
     from dust_model import DustConfig, build
     from pipelines import checkpoint
-    from pipelines.data import MixtureSpec, make_loader
+    from pipelines.config import load as load_config
+    from pipelines.data import make_loader
+    from pipelines.train import mixture_spec
     from report import cpu_model
 
     torch.set_num_threads(2)
     out: dict = {"bench": "probe_embodiment_loss", "cpu": cpu_model(), "batches": args.batches, "swap": swaps,
                  "runs": {}}
     for run in args.runs:
-        cfg = json.loads((run / "run.json").read_text())["config"]
-        data = [dict(e, path=swaps.get(e["path"], e["path"])) for e in cfg["data"]]
-        spec = MixtureSpec.from_config(data, vision_grid=cfg["vision_grid"],
-                                       max_text_tokens=cfg["max_text_tokens"], cameras=cfg["cameras"] or None,
-                                       condition=cfg["condition"], vision=cfg["vision"] or None,
-                                       max_state_dim=cfg["max_state_dim"], max_action_dim=cfg["max_action_dim"])
+        cfg = load_config(base=json.loads((run / "run.json").read_text())["config"])
+        spec = mixture_spec(cfg, [dict(e, path=swaps.get(e["path"], e["path"])) for e in cfg.data])
         ckpt = checkpoint.resolve(run)
         meta = checkpoint.load_meta(ckpt)
         model = build(meta["model"], DustConfig.from_dict(meta["model_config"])).eval()
         model.load_state_dict(checkpoint.load_weights(ckpt))
         names = {e["id"]: n for n, e in spec.info()["embodiments"].items()}
         weights = [s.weight for s in spec.sources]
-        share = {}
+        share = {}   # an entry's weight split evenly between its datasets (each entry here has one)
         for s, w in zip(spec.sources, weights):
             for d in s.datasets:
                 for n in d.embodiments:
                     share[n] = share.get(n, 0.0) + w / sum(weights) / len(s.datasets)
         sums: dict[str, list[float]] = {}
         gen = torch.Generator().manual_seed(args.seed)
-        loader = make_loader(spec, cfg["batch_size"], num_workers=0, seed=args.seed)
+        loader = make_loader(spec, cfg.batch_size, num_workers=0, seed=args.seed)
         with torch.no_grad():
             for _, batch in zip(range(args.batches), loader):
                 for eid in batch["embodiment"].unique().tolist():
@@ -78,7 +76,7 @@ def main() -> int:
         out["runs"][run.name] = {
             "model": meta["model"], "checkpoint": ckpt.name,
             "embodiments": {n: {"action_loss": round(s / c, 4), "rows": c,
-                                "samples_seen_in_training": round(cfg["steps"] * cfg["batch_size"] * share.get(n, 0))}
+                                "samples_seen_in_training": round(cfg.steps * cfg.batch_size * share.get(n, 0))}
                             for n, (s, c) in sorted(sums.items())}}
         print(f"{run.name}: " + ", ".join(f"{n} {v['action_loss']}" for n, v in
                                         out["runs"][run.name]["embodiments"].items()), file=sys.stderr)

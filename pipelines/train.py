@@ -57,6 +57,14 @@ class LossModule(torch.nn.Module):
         return self.model.loss(batch, generator=generator)
 
 
+def mixture_spec(cfg: TrainConfig, data: list[dict] | None = None) -> MixtureSpec:
+    """The run's mixture: its datasets (or `data`, e.g. held-out demos in an entry's place) with its layout."""
+    return MixtureSpec.from_config(cfg.data if data is None else data, vision_grid=cfg.vision_grid,
+                                   max_text_tokens=cfg.max_text_tokens, cameras=cfg.cameras or None,
+                                   condition=cfg.condition, vision=cfg.vision or None,
+                                   max_state_dim=cfg.max_state_dim, max_action_dim=cfg.max_action_dim)
+
+
 def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     decay, plain = [], []
     for name, p in model.named_parameters():
@@ -104,10 +112,7 @@ class Trainer:
         want = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
         self.device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if want == "cuda" else want)
         self.out = Path(cfg.out)
-        self.spec = MixtureSpec.from_config(cfg.data, vision_grid=cfg.vision_grid, max_text_tokens=cfg.max_text_tokens,
-                                            cameras=cfg.cameras or None, condition=cfg.condition,
-                                            vision=cfg.vision or None, max_state_dim=cfg.max_state_dim,
-                                            max_action_dim=cfg.max_action_dim)
+        self.spec = mixture_spec(cfg)
         info = self.spec.info()
         d_s, d_a = info["d_s"], info["d_a"]
         if d_s < 1 or d_a < 1:
