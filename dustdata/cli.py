@@ -5,11 +5,14 @@ import argparse
 import json
 import logging
 import sys
+from dataclasses import fields
 
 import schemas
 from dustdata import __version__
 from dustdata.convert import ConvertError, parse_size
 from dustdata.embed import EmbedError
+from dustdata.embed.tower import FitConfig
+from dustdata.embed.tower import __doc__ as tower_doc
 from dustdata.episode import EpisodeError
 from dustdata.samples import DEFAULT_JPEG_QUALITY, MemberError
 from dustdata.shards.manifest import DatasetError
@@ -219,6 +222,20 @@ def cmd_embed(args) -> int:
     return 0
 
 
+def cmd_tower_fit(args) -> int:
+    from dustdata.embed.tower import fit
+    from dustdata.progress import progress
+
+    cfg = FitConfig(**{f.name: getattr(args, f.name) for f in fields(FitConfig)})
+    cameras = [c for c in args.cameras.split(",") if c] if args.cameras else None
+    with progress("fitting tower", total=cfg.steps, unit="steps") as bar:
+        summary = fit(args.dataset, args.out, cameras=cameras, cfg=cfg, bar=bar)
+    print(f"{args.out}: a SigLIP-architecture tower ({cfg.hidden} wide, {cfg.layers} layers) fitted by masked image "
+          f"modelling on {summary['frames']} frames for {summary['steps']} steps (loss {summary['loss_first']:.3f} -> "
+          f"{summary['loss_last']:.3f}); embed with: dustdata embed DATASET --embedder siglip:{args.out}")
+    return 0
+
+
 def cmd_inspect(args) -> int:
     from dustdata.inspect import inspect
 
@@ -336,6 +353,18 @@ def build_parser() -> argparse.ArgumentParser:
     em.add_argument("--workers", type=int, default=1, help="threads decoding JPEGs ahead of the encoder")
     em.add_argument("--force", action="store_true", help="replace embeddings made by another embedder")
     em.set_defaults(fn=cmd_embed)
+
+    t = verbs.add_parser("tower", help="fit a frozen vision tower on a dataset's frames (no download needed)")
+    tv = t.add_subparsers(dest="tower_verb", metavar="VERB", required=True)
+    tf = tv.add_parser("fit", help="masked image modelling of a small SigLIP tower; then embed --embedder siglip:DIR",
+                       formatter_class=fmt, description=tower_doc)
+    tf.add_argument("dataset", help="a converted dataset (its JPEG frames are read)")
+    tf.add_argument("-o", "--out", required=True, help="the checkpoint folder to write (config.json, model.safetensors)")
+    tf.add_argument("--cameras", default=None, help="comma-separated cameras whose frames are used (default: all)")
+    for f in fields(FitConfig):
+        tf.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default,
+                        help=f"(default %(default)s)")
+    tf.set_defaults(fn=cmd_tower_fit)
 
     i = verbs.add_parser("inspect", help="summary table, contact sheet and trajectory plot",
                          description="Summarize a dataset: episodes, samples, shards, embodiments, cameras, "

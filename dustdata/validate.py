@@ -125,6 +125,8 @@ class _ShardCheck:
         expected = {f"{c}.jpg" for c in m["cameras"]} | {"state.npy", "instruction.txt", "meta.json"}
         if emb.has_action:
             expected |= {"action.npy", "action_mask.npy"}
+        if m.get("privileged"):
+            expected.add("privileged.npy")
         for name in sorted(expected - set(members)):
             self.problem(where, f"member {name} missing")
         extra = {n for n in members if n not in expected and not n.endswith(".emb.npy")}
@@ -137,6 +139,9 @@ class _ShardCheck:
         for name, (shape, dtype) in arrays.items():
             if name in members:
                 self.array(where, name, members[name], shape, dtype)
+        if m.get("privileged") and "privileged.npy" in members:
+            self.array(where, "privileged.npy", members["privileged.npy"],
+                       (m["privileged"]["tokens"], m["privileged"]["dim"]), np.float16)
         for name in members:
             if name.endswith(".emb.npy"):
                 self.array(where, name, members[name], None, np.float16)

@@ -10,7 +10,9 @@ Layout of `cond` [..., N_c, D_c], D_c = D_v + D_t + n_sources, n_sources = len(c
              [D_v + D_t + i]              1 on tokens of source i (camera i, or the text: i = n_cams)
 
 The channel blocks are disjoint, so one Linear over D_c equals a separate projection per source plus a
-learned per-source bias. Padding tokens (a camera the sample lacks, text past its length or past
+learned per-source bias. A `scene` layout (tokens, dim) replaces all of it: the condition is a
+per-sample `{key}.privileged.npy` of ground-truth scene tokens (e.g. DustBench's object poses and
+roles, dustdata/sim/dustbench/privileged.py), its last channel 1 on real tokens: no frames, no text. Padding tokens (a camera the sample lacks, text past its length or past
 `max_text_tokens`) are all zero, with `cond_mask` False. The training loader and the policy at
 inference (frames embedded live, or read from `.emb.npy`) both call `build_condition`.
 """
@@ -46,8 +48,14 @@ class ConditionLayout:
     text_dim: int
     grid: int = EMBEDDED_GRID
     max_text_tokens: int = 16
+    scene: tuple[int, int] | None = None   # (tokens, dim) of a privileged scene-state condition
 
     def __post_init__(self):
+        if self.scene is not None:
+            if len(self.scene) != 2 or min(self.scene) < 1:
+                raise ValueError(f"a scene condition needs (tokens, dim) >= 1, got {self.scene}")
+            object.__setattr__(self, "scene", tuple(int(v) for v in self.scene))
+            return
         if self.grid not in GRIDS:
             raise ValueError(f"vision_grid must be one of {GRIDS}, got {self.grid}")
         if self.max_text_tokens < 1 or not self.cameras:
@@ -62,11 +70,15 @@ class ConditionLayout:
     @property
     def tokens(self) -> int:
         """N_c."""
+        if self.scene is not None:
+            return self.scene[0]
         return len(self.cameras) * self.vision_tokens + self.max_text_tokens
 
     @property
     def dim(self) -> int:
         """D_c."""
+        if self.scene is not None:
+            return self.scene[1]
         return self.vision_dim + self.text_dim + len(self.cameras) + 1
 
     def to_dict(self) -> dict:
@@ -74,7 +86,13 @@ class ConditionLayout:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ConditionLayout":
-        return cls(**dict(d, cameras=tuple(d["cameras"])))
+        return cls(**dict(d, cameras=tuple(d["cameras"]), scene=tuple(d["scene"]) if d.get("scene") else None))
+
+
+def scene_condition(tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Privileged scene tokens [..., N, D] (last channel 1 on real tokens) -> (cond float32, cond_mask bool)."""
+    tokens = np.asarray(tokens, np.float32)
+    return tokens, tokens[..., -1] > 0.5
 
 
 def build_condition(frame_tokens: dict[str, np.ndarray], text_tokens: np.ndarray, text_mask: np.ndarray,

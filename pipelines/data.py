@@ -57,12 +57,13 @@ from dustdata.embodiment import Embodiment
 from dustdata.samples import decode_jpeg, decode_npy
 from dustdata.shards.manifest import DatasetError
 from dustdata.shards.reader import Dataset, ErrorPolicy
-from pipelines.condition import EMBEDDED_GRID, ConditionLayout, build_condition, pool_grid
+from pipelines.condition import EMBEDDED_GRID, ConditionLayout, build_condition, pool_grid, scene_condition
 from pipelines.normalize import Normalizer, combine
 
 log = logging.getLogger(__name__)
 
-CONDITIONS = ("embedded", "live")
+CONDITIONS = ("embedded", "live", "privileged")
+SCENE_MEMBER = "privileged.npy"
 DEFAULT_SHUFFLE = 1000
 ENTRY_KEYS = {"path", "weight", "shards"}
 # What makes two datasets' embeddings one space: the tower's weights and output, and the text model's.
@@ -89,6 +90,7 @@ class _Dataset:
     embodiments: dict[str, dict]
     embedder: dict | None
     stats: str | None        # stats.json, if `dustdata stats` ran
+    privileged: dict | None = None   # the manifest's scene-state description, if annotated
 
     @property
     def instructions(self) -> tuple[str, str]:
@@ -126,7 +128,9 @@ class MixtureSpec:
         shard files by URLs webdataset opens (`pipe:...`, `file:...`), one per manifest shard, in order.
         cameras: which cameras' tokens enter the condition (default: every camera with tokens).
         condition: "embedded" reads `.emb.npy`; "live" runs the tower `vision` (a load_vision spec) on
-        the JPEGs in the loader.
+        the JPEGs in the loader; "privileged" reads each sample's ground-truth scene tokens
+        (`.privileged.npy`, the manifest's `privileged`) as the whole condition, no frames or text (the
+        world-model target is still the embedded target camera).
         max_state_dim, max_action_dim: pad to these (0: the mixture's largest), e.g. to keep a pretrained
         model's state and action heads for a finetuning mixture.
         """
@@ -139,7 +143,7 @@ class MixtureSpec:
         sources = [_source(i, e, condition) for i, e in enumerate(entries)]
         datasets = [d for s in sources for d in s.datasets]
         k = _one_k(datasets, k)
-        if condition == "embedded":
+        if condition in ("embedded", "privileged"):
             embedder = _one_embedder(datasets)
             d_v, d_t = int(embedder["dim"]), int(embedder["text"]["dim"])
         else:
@@ -156,6 +160,12 @@ class MixtureSpec:
                 raise LoaderError(f"max_{which}_dim={given} is smaller than the {which} of {name} ({largest} dims)")
             dims.append(max(given, largest))
         have = list(dict.fromkeys(c for d in datasets for c in d.cameras))
+        scene = None
+        if condition == "privileged":   # the scene tokens are the whole condition: no camera enters it
+            shapes = {(d.privileged["tokens"], d.privileged["dim"]) for d in datasets}
+            if len(shapes) > 1:
+                raise LoaderError(f"the mixture's privileged scene tokens differ in shape: {sorted(shapes)}")
+            scene, have, cameras = shapes.pop(), [], []
         missing = [c for c in cameras or [] if c not in have]
         if cameras and len(missing) == len(cameras):
             raise LoaderError(f"cameras {', '.join(cameras)}: none is in the mixture's datasets (they have {', '.join(have)})")
@@ -164,7 +174,7 @@ class MixtureSpec:
             log.warning("camera %r is in none of the mixture's datasets (they have %s): its condition tokens are padding",
                         cam, ", ".join(have))
         try:
-            layout = ConditionLayout(tuple(cameras or have), d_v, d_t, int(vision_grid), int(max_text_tokens))
+            layout = ConditionLayout(tuple(cameras or have), d_v, d_t, int(vision_grid), int(max_text_tokens), scene)
         except ValueError as exc:
             raise LoaderError(str(exc)) from None
         return cls(sources, k, *dims, layout, _normalizer(datasets, embodiments), condition, vision, embedder)
@@ -212,11 +222,14 @@ def _open(root: Path, shards: list[str] | None, condition: str) -> _Dataset:
     except DatasetError as exc:
         raise LoaderError(str(exc)) from None
     m = ds.manifest
-    if condition == "embedded" and m["embedder"] is None:
+    if condition in ("embedded", "privileged") and m["embedder"] is None:
         raise LoaderError(f"{root}: has no embeddings; run `dustdata embed {root}` first (or use condition='live')")
+    if condition == "privileged" and not m.get("privileged"):
+        raise LoaderError(f"{root}: has no privileged scene state (`.privileged.npy`); DustBench recordings get it "
+                          f"with `python -m dustdata.sim.dustbench privileged {root} -o OUT`")
     if shards is not None and len(shards) != len(m["shards"]):
         raise LoaderError(f"{root}: {len(shards)} shard URLs given, the manifest lists {len(m['shards'])} shards")
-    if condition == "embedded":
+    if condition in ("embedded", "privileged"):
         cameras, target = list(m["embedder"]["cameras"]), m["embedder"]["target_camera"]
     else:
         from dustdata.embed.run import target_camera
@@ -226,7 +239,7 @@ def _open(root: Path, shards: list[str] | None, condition: str) -> _Dataset:
     return _Dataset(root=str(root), urls=list(shards) if shards is not None else [str(p) for p in ds.shard_paths],
                     samples=[s["samples"] for s in m["shards"]], sha256=[s["sha256"] for s in m["shards"]],
                     k=m["k"], cameras=cameras, target=target, embodiments=m["embodiments"], embedder=m["embedder"],
-                    stats=str(root / m["stats"]["path"]) if m["stats"] else None)
+                    stats=str(root / m["stats"]["path"]) if m["stats"] else None, privileged=m.get("privileged"))
 
 
 def _one_k(datasets: list[_Dataset], k: int | None) -> int:
@@ -317,6 +330,7 @@ class _Part:
     text_mask: np.ndarray          # [u, M]
     text_row: np.ndarray           # [n] row of `text`
     embodiment: np.ndarray         # [n] ids
+    scene: np.ndarray | None = None  # [n, N_c, D_c] privileged scene tokens (condition "privileged")
 
 
 def _member(raw: dict, name: str, fn=None):
@@ -368,6 +382,8 @@ class _Reader:
         suffix = ".jpg" if live else ".emb.npy"
         wanted = {"meta.json", "state.npy", "action.npy", "action_mask.npy", "instruction.txt",
                   *(f"{c}{suffix}" for c in {*cams, d.target})}
+        if spec.layout.scene is not None:
+            wanted.add(SCENE_MEMBER)
         if d.root not in self._datasets:
             self._datasets[d.root] = Dataset(d.root)
         policy = ErrorPolicy("warn")
@@ -399,9 +415,16 @@ class _Reader:
 
         frames = {c: tokens(c) for c in dict.fromkeys([*cams, d.target])}
         text, text_mask, text_row = self._text(d, raws)
+        scene = None
+        if spec.layout.scene is not None:
+            scene = np.stack([_member(r, SCENE_MEMBER, decode_npy) for r in raws])
+            if scene.shape[1:] != spec.layout.scene:
+                raise _Corrupt(f"member {SCENE_MEMBER} of shape {list(scene.shape[1:])}, expected "
+                               f"{list(spec.layout.scene)}")
+            scene = _float32(scene)
         return _Part(keys=[r["__key__"] for r in raws], frames={c: frames[c] for c in cams},
                      target=frames[d.target], future=future, text=text, text_mask=text_mask, text_row=text_row,
-                     **self._robot(d, raws, metas))
+                     scene=scene, **self._robot(d, raws, metas))
 
     def _pairs(self, raws: list[dict], metas: list[dict]) -> np.ndarray:
         """Row of sample t+k for each row, after checking every episode is whole and in t order."""
@@ -629,7 +652,10 @@ class MixtureStream(IterableDataset):
                "future": np.zeros((b, n_v, d_v), np.float32), "future_mask": np.zeros(b, bool),
                "embodiment": np.zeros(b, np.int64)}
         keys = [""] * b
+        scene = np.zeros((b, lay.tokens, lay.dim), np.float32) if lay.scene is not None else None
         for part, rows, where in picks:
+            if scene is not None:
+                scene[where] = part.scene[rows]
             for cam, tokens in part.frames.items():
                 frames[cam][where] = tokens[rows]
                 present[cam][where] = True
@@ -641,7 +667,10 @@ class MixtureStream(IterableDataset):
             out["future_mask"][where] = True
             for w, r in zip(where, rows):
                 keys[w] = part.keys[r]
-        out["cond"], out["cond_mask"] = build_condition(frames, text, text_mask, lay, frame_mask=present)
+        if scene is not None:
+            out["cond"], out["cond_mask"] = scene_condition(scene)
+        else:
+            out["cond"], out["cond_mask"] = build_condition(frames, text, text_mask, lay, frame_mask=present)
         batch = {name: torch.from_numpy(a) for name, a in out.items()}
         batch["keys"] = keys
         return batch

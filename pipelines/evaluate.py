@@ -176,16 +176,21 @@ class Rollouts:
             self.policy.bind(env)
         return env, obs
 
-    def act(self, obs: dict, setting: Setting) -> np.ndarray:
+    def act(self, obs: dict, setting: Setting, env=None) -> np.ndarray:
         images = {cam: obs["images"][cam] for cam in self.policy.cameras if cam in obs["images"]}
+        extra = {}
+        if getattr(self.policy, "privileged", False):   # the ceiling: ground-truth scene tokens, no frames
+            from dustdata.sim.dustbench.privileged import observe
+
+            extra["scene"] = observe(env)[0]
         return np.asarray(self.policy.act(images, obs["state"], obs["instruction"], embodiment=self.embodiment,
-                                          steps=self.n_a, q=setting.q, mode=setting.mode))
+                                          steps=self.n_a, q=setting.q, mode=setting.mode, **extra))
 
     def refusal(self, setting: Setting, task: str, seed: int) -> str | None:
         """Why the policy refuses this setting (a ValueError on the first call), or None."""
-        _, obs = self.start(task, seed, render=bool(self.policy.cameras))
+        env, obs = self.start(task, seed, render=bool(self.policy.cameras))
         try:
-            self.act(obs, setting)
+            self.act(obs, setting, env)
         except ValueError as exc:
             return str(exc)
         return None
@@ -197,7 +202,7 @@ class Rollouts:
         steps, latencies, nfe, done, info = 0, [], 0, False, {"success": False}
         while not done:
             t0 = time.perf_counter()
-            chunk = self.act(obs, job.setting)
+            chunk = self.act(obs, job.setting, env)
             latencies.append((time.perf_counter() - t0) * 1e3)
             nfe += self.policy.last_nfe
             if chunk.ndim != 2 or len(chunk) < self.h:

@@ -19,7 +19,7 @@ import torch
 
 from dust_model import DustConfig, build
 from pipelines import checkpoint
-from pipelines.condition import ConditionLayout, build_condition
+from pipelines.condition import ConditionLayout, build_condition, scene_condition
 from pipelines.normalize import Normalizer
 
 
@@ -71,13 +71,24 @@ class Policy:
         return list(self.layout.cameras)
 
     @property
+    def privileged(self) -> bool:
+        """Conditioned on ground-truth scene tokens (`scene=` in act), not on frames and the instruction."""
+        return self.layout.scene is not None
+
+    @property
     def chunk(self) -> int:
         return self.cfg.chunk
 
     def reset(self, seed: int) -> None:
         self.generator.manual_seed(int(seed))
 
-    def condition(self, images: dict[str, np.ndarray], instruction: str) -> tuple[np.ndarray, np.ndarray]:
+    def condition(self, images: dict[str, np.ndarray], instruction: str, scene: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        if self.privileged:
+            if scene is None or np.shape(scene) != self.layout.scene:
+                raise PolicyError(f"this policy is conditioned on privileged scene tokens: pass scene= of shape "
+                                  f"{list(self.layout.scene)}, got {None if scene is None else list(np.shape(scene))}")
+            return scene_condition(scene)
         frames = {}
         for cam in self.layout.cameras:
             if cam in images:
@@ -89,12 +100,12 @@ class Policy:
 
     @torch.no_grad()
     def act(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, *, embodiment: str | None = None,
-            steps: int = 4, q: int = 1, mode: str = "joint") -> np.ndarray:
+            steps: int = 4, q: int = 1, mode: str = "joint", scene: np.ndarray | None = None) -> np.ndarray:
         name = embodiment or self.embodiments[0]
         if name not in self.info:
             raise PolicyError(f"the policy cannot act for {name!r}; it was trained for {', '.join(self.embodiments)}")
         info, cfg = self.info[name], self.cfg
-        cond, cond_mask = self.condition(images, instruction)
+        cond, cond_mask = self.condition(images, instruction, scene)
         state_n, _ = self.normalizer.normalize(name, np.asarray(state, np.float32))
         d_s = len(state_n)
         dev = self.device

@@ -14,7 +14,6 @@ import json
 import logging
 import os
 import shutil
-import tarfile
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -25,11 +24,11 @@ import numpy as np
 from dustdata.embed import EmbedError, load_text, load_vision
 from dustdata.progress import progress
 from dustdata.samples import MemberError, decode_jpeg, encode_npy
-from dustdata.shards.files import TMP_SUFFIX, HashingWriter, commit, json_bytes, sha256_file, write_atomic
+from dustdata.shards.files import TMP_SUFFIX, json_bytes, sha256_file, write_atomic
 from dustdata.shards.manifest import EPISODES, MANIFEST, DatasetError, load_manifest, read_episodes, write_episodes, \
     write_manifest
-from dustdata.shards.tarscan import scan
-from dustdata.shards.writer import PROGRESS, SHARD_DIR, shard_name, write_tar_member
+from dustdata.shards.rewrite import Samples, read_samples, write_shard
+from dustdata.shards.writer import PROGRESS, SHARD_DIR, shard_name
 
 log = logging.getLogger(__name__)
 
@@ -153,17 +152,12 @@ def _load_journal(root: Path, settings: dict, force: bool) -> dict:
     return state
 
 
-def _read_samples(path: Path) -> list[tuple[str, list[tuple[str, bytes]]]]:
-    """A shard's samples in order: (key, [(suffix, bytes)]), less any earlier embeddings."""
-    samples: list[tuple[str, list]] = []
+def _read_samples(path: Path) -> Samples:
+    """A shard's samples in order, less any earlier embeddings."""
     try:
-        for key, suffix, data in scan(path, lambda k, s: not s.endswith(EMB_SUFFIX)):
-            if not samples or samples[-1][0] != key:
-                samples.append((key, []))
-            samples[-1][1].append((suffix, data))
+        return read_samples(path, lambda k, s: not s.endswith(EMB_SUFFIX))
     except DatasetError as exc:
         raise EmbedError(str(exc)) from None
-    return samples
 
 
 def _decode(path: Path, cam: str, keys: list[str], jpegs: list[bytes]) -> np.ndarray:
@@ -184,7 +178,7 @@ def _batches(path: Path, samples: list, cams: list[str], batch_size: int, pool: 
         name = f"{cam}.jpg"
         frames = []
         for key, members in samples:
-            data = next((d for s, d in members if s == name), None)
+            data = members.get(name)
             if data is None:
                 raise EmbedError(f"{path}: key {key}: member {name} missing")
             frames.append((key, data))
@@ -252,27 +246,14 @@ def _finish_shard(job, samples: list, embs: dict, cams: list[str], state: dict, 
     _, entry, _, final = job
     sha, size = _write_shard(final, samples, embs, cams)
     state["shards"].append(dict(entry, path=str(final.relative_to(root)), sha256=sha, bytes=size))
-    texts = {d.decode("utf-8", "replace") for _, members in samples for s, d in members if s == "instruction.txt"}
+    texts = {m["instruction.txt"].decode("utf-8", "replace") for _, m in samples if "instruction.txt" in m}
     state["instructions"] = sorted(set(state["instructions"]) | texts)
     write_atomic(root / PROGRESS, json_bytes(state))
 
 
-def _write_shard(final: Path, samples: list, embs: dict[str, np.ndarray], cams: list[str]) -> tuple[str, int]:
-    tmp = final.with_name(final.name + TMP_SUFFIX)
-    try:
-        with open(tmp, "wb") as f:
-            hasher = HashingWriter(f)
-            with tarfile.open(fileobj=hasher, mode="w", format=tarfile.PAX_FORMAT) as tar:
-                for j, (key, members) in enumerate(samples):
-                    for suffix, data in members:
-                        write_tar_member(tar, f"{key}.{suffix}", data)
-                    for cam in cams:
-                        write_tar_member(tar, f"{key}.{cam}{EMB_SUFFIX}", encode_npy(embs[cam][j]))
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    commit(tmp, final)
-    return hasher.sha256, hasher.bytes
+def _write_shard(final: Path, samples: Samples, embs: dict[str, np.ndarray], cams: list[str]) -> tuple[str, int]:
+    return write_shard(final, samples, [{f"{cam}{EMB_SUFFIX}": encode_npy(embs[cam][j]) for cam in cams}
+                                        for j in range(len(samples))])
 
 
 def _write_instructions(root: Path, text, texts: list[str], batch: int) -> dict:

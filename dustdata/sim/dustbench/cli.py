@@ -1,4 +1,5 @@
 """python -m dustdata.sim.dustbench record --out DIR --kind mcap|video|egodex [--tasks ...] [--embodiment ...]
+   python -m dustdata.sim.dustbench privileged DATASET -o OUT   (ground-truth scene tokens by replay)
 
 Writes --episodes expert demonstrations per task, seeds --seed .. --seed + episodes - 1, in
 --workers processes, and the sidecars each converter wants:
@@ -91,7 +92,16 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--noise", type=float, default=record.NOISE, help="expert action noise, m (default %(default)s)")
     r.add_argument("--image-size", type=int, default=96, help="camera images are N x N (default %(default)s)")
     r.add_argument("--workers", type=int, default=1)
+    v = sub.add_parser("privileged", help="the dataset again, with each sample's ground-truth scene tokens",
+                       description="Replay every episode of a converted DustBench MCAP dataset in the simulator "
+                       "and write the dataset again into OUT with {key}.privileged.npy per sample (object poses, "
+                       "kinds and roles: the privileged-ceiling condition, `condition = \"privileged\"` in a "
+                       "training config). A recording that does not replay is refused with its episode and step.")
+    v.add_argument("dataset", type=Path, help="an embedded dataset converted from `record --kind mcap` logs")
+    v.add_argument("-o", "--out", type=Path, required=True, help="a new folder")
     args = p.parse_args(argv)
+    if args.verb == "privileged":
+        return _privileged(args.dataset, args.out)
     if args.episodes < 1 or args.workers < 1:
         p.error("--episodes and --workers must be >= 1")
     if args.image_size < 16 or args.image_size % 2:
@@ -119,3 +129,17 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(summary))
     return 0
 
+
+def _privileged(dataset: Path, out: Path) -> int:
+    import sys
+
+    from dustdata.shards.manifest import DatasetError
+    from dustdata.sim.dustbench.privileged import PrivilegedError, annotate
+
+    try:
+        m = annotate(dataset, out)
+    except (PrivilegedError, DatasetError) as exc:
+        print(f"dustbench privileged: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({"out": str(out), "samples": m["totals"]["samples"], "privileged": m["privileged"]}))
+    return 0

@@ -1,0 +1,470 @@
+"""Why do DustBench policies fail? Ceilings and probes, each number into bench/DIAGNOSIS.md.
+
+  python bench/diagnose.py [--out out/diag] [--steps 1500] [--episodes 10] [--stages harness,ceiling,probes,openloop]
+
+The same demos (25 per task, seeds 0..24, as the demo and bench/reproduce.py record them), the same
+training budget (preset `small`, batch 32, lr 3e-4, --steps) and the same evaluation seeds (seed set 0,
+--episodes per task) as the reproduction; one table per rung of the ladder:
+
+  harness   the scripted expert closed loop on the evaluation seeds, and every recorded demo replayed
+            through the policy path: its recorded chunks, normalized and de-normalized by the run's
+            normalizer (the gripper binarized), executed open-loop for the evaluator's exec horizon and
+            re-planned, in the evaluator's own rollout loop. A replay that fails, or whose state leaves
+            the recorded one, is a bug in conversion, timing or normalization, not a learning problem.
+  ceiling   `dust` and `groot_dit` trained on the frozen-tower condition (frames + instruction, as the
+            reproduction) and on the privileged condition (ground-truth object poses, kinds and roles:
+            dustdata/sim/dustbench/privileged.py), same data, steps and seeds; closed-loop success of each.
+  probes    what the condition's frozen features hold: ridge and a small MLP from the frame tokens (side +
+            wrist, grid 4 and 8) and the instruction's sentence vector to each object's xy, the named
+            object's xy and the named object's identity; per task, fitted on the training demos and
+            scored on held-out demos (seeds 30000.., other layouts).
+  openloop  held-out action MSE (normalized units, 4 Euler steps) of each trained policy.
+
+Resumable: every finished piece (a run, an evaluation, a probe table) is kept under OUT and skipped;
+`--report-only` rewrites DIAGNOSIS.md from what is there.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+from pipelines.demo import CONFIGS, FULL, ROBOT, Source, prepare  # noqa: E402
+
+STAGES = ("harness", "ceiling", "probes", "openloop")
+MODELS = ("dust", "groot_dit")
+CONDITIONS = ("vision", "privileged")
+GRIDS = (4, 8)
+HELD_OUT_SEED = 30_000
+LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
+
+
+# ------------------------------------------------------------------------------------------ data
+
+def data(out: Path, tower: str = "tiny") -> dict[str, Path]:
+    """The robot demos and held-out demos, embedded, and both again with privileged scene tokens."""
+    from dustdata.sim.dustbench.privileged import annotate
+
+    got = prepare(out, FULL, {"robot": Source("mcap", ROBOT, FULL.robot_episodes, 0),
+                              "robot_heldout": Source("mcap", ROBOT, 5, HELD_OUT_SEED)})
+    for name in list(got):
+        priv = out / "data" / f"{name}-priv"
+        if not (priv / "manifest.json").exists():
+            import shutil
+
+            shutil.rmtree(priv, ignore_errors=True)
+            annotate(got[name], priv)
+        got[f"{name}-priv"] = priv
+    return got
+
+
+def episodes_of(dataset: Path) -> list[dict]:
+    """Every episode of a converted DustBench dataset: task, seed, states [T, d_s], chunks [T, k, d_a]."""
+    from dustdata.samples import decode_npy
+    from dustdata.shards.manifest import load_manifest, read_episodes
+    from dustdata.shards.rewrite import read_samples
+    from dustdata.sim.dustbench.privileged import episode_source
+
+    source = {r["uid"]: r["source"] for r in read_episodes(dataset)}
+    eps: dict[str, dict] = {}
+    for shard in load_manifest(dataset)["shards"]:
+        for _, m in read_samples(dataset / shard["path"], lambda k, s: s in ("meta.json", "state.npy", "action.npy")):
+            meta = json.loads(m["meta.json"])
+            ep = eps.setdefault(meta["episode"], {"uid": meta["episode"], "states": [], "chunks": []})
+            ep["states"].append(decode_npy(m["state.npy"]))
+            ep["chunks"].append(decode_npy(m["action.npy"]))
+    for uid, ep in eps.items():
+        ep["task"], ep["seed"] = episode_source(source[uid])
+        ep["states"], ep["chunks"] = np.stack(ep["states"]), np.stack(ep["chunks"])
+    return list(eps.values())
+
+
+# --------------------------------------------------------------------------------------- harness
+
+class ReplayPolicy:
+    """A recorded demo behind the Policy interface: at control step t it returns the chunk recorded at t,
+    normalized and de-normalized as a trained policy's would be, and notes how far the live state is
+    from the recorded one."""
+
+    cameras: list[str] = []
+    last_nfe = 0
+
+    def __init__(self, episodes: list[dict], normalizer):
+        self.by = {(e["task"], e["seed"]): e for e in episodes}
+        self.normalizer, self.embodiments = normalizer, [ROBOT]
+        self.chunk = episodes[0]["chunks"].shape[1]
+        self.env, self.gap = None, 0.0
+
+    def reset(self, seed: int) -> None:
+        self.gap = 0.0
+
+    def bind(self, env) -> None:
+        self.env = env
+
+    def act(self, images, state, instruction, *, embodiment, steps=4, q=1, mode="joint") -> np.ndarray:
+        ep = self.by[(self.env.task, self.env.seed)]
+        t = min(self.env.t, len(ep["chunks"]) - 1)
+        self.gap = max(self.gap, float(np.max(np.abs(np.asarray(state) - ep["states"][t]))))
+        _, chunk = self.normalizer.normalize(embodiment, ep["states"][t], ep["chunks"][t])
+        return self.normalizer.denormalize_action(embodiment, chunk)
+
+
+def harness(out: Path, d: dict[str, Path], episodes: int) -> dict:
+    from dustdata.sim.dustbench import TASKS
+    from pipelines.data import MixtureSpec
+    from pipelines.evaluate import Job, Rollouts, Setting, evaluate
+
+    path = out / "diagnose" / "harness.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    expert = evaluate("expert", tasks=list(TASKS), embodiment=ROBOT, episodes=episodes, seeds=(0,), workers=2,
+                      out=out / "eval" / "expert")["settings"][0]
+    eps = episodes_of(d["robot"])
+    spec = MixtureSpec.from_config([{"path": str(d["robot"])}])
+    policy = ReplayPolicy(eps, spec.normalizer)
+    h = max(1, policy.chunk // 2)   # the evaluator's default exec horizon
+    roll = Rollouts(policy, ROBOT, 96, 4, h)
+    replays = []
+    for i, ep in enumerate(eps):
+        r = roll.run(Job(Setting("joint", 1), ep["task"], 0, i, ep["seed"], None))
+        replays.append({"task": ep["task"], "seed": ep["seed"], "success": r["success"], "steps": r["steps"],
+                        "recorded_steps": len(ep["states"]), "max_state_gap": policy.gap})
+    result = {"exec_horizon": h, "chunk": policy.chunk,
+              "expert": {t: expert["tasks"][t] for t in TASKS} | {"overall": expert["overall"]},
+              "replay": {t: {"episodes": sum(r["task"] == t for r in replays),
+                             "successes": sum(r["success"] for r in replays if r["task"] == t),
+                             "max_state_gap": max((r["max_state_gap"] for r in replays if r["task"] == t), default=0.0)}
+                         for t in TASKS},
+              "replay_failures": [r for r in replays if not r["success"]]}
+    save(path, result)
+    return result
+
+
+# --------------------------------------------------------------------------------------- ceiling
+
+def run_dir(out: Path, model: str, condition: str, seed: int) -> Path:
+    return out / "runs" / f"{model}-{condition}-s{seed}"
+
+
+def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, steps: int) -> Path:
+    from pipelines.config import load
+    from pipelines.train import Trainer
+
+    run = run_dir(out, model, condition, seed)
+    if not (run / "summary.json").exists():
+        base = tomllib.loads((CONFIGS / "demo_joint.toml").read_text())
+        path = d["robot-priv"] if condition == "privileged" else d["robot"]
+        cfg = load(base={**base, "out": str(run), "model": model, "init_from": "", "steps": steps, "seed": seed,
+                         "data": [{"path": str(path)}], "log_every": 100,
+                         "condition": "privileged" if condition == "privileged" else "embedded"})
+        print(f"\n== train {run.name}: {steps} steps", flush=True)
+        t0 = time.time()
+        Trainer(cfg, resume=True).fit()
+        (run / "wall_s.txt").write_text(f"{time.time() - t0:.0f}\n")
+    return run
+
+
+def closed_loop(out: Path, run: Path, episodes: int) -> dict:
+    from dustdata.sim.dustbench import TASKS
+    from pipelines.evaluate import evaluate
+
+    res = out / "eval" / run.name / "results.json"
+    if not res.exists():
+        print(f"\n== eval {run.name}", flush=True)
+        evaluate(run, tasks=list(TASKS), embodiment=ROBOT, episodes=episodes, seeds=(0,), workers=2, out=res.parent)
+    return json.loads(res.read_text())["settings"][0]
+
+
+# ---------------------------------------------------------------------------------------- probes
+
+def probe_table(dataset: Path, grid: int) -> dict:
+    """Per sample: features (frame tokens of side + wrist at `grid`, the instruction's sentence vector),
+    the privileged tokens, the task and the episode."""
+    from safetensors.numpy import load_file
+
+    from dustdata.samples import decode_npy
+    from dustdata.shards.manifest import load_manifest
+    from dustdata.shards.rewrite import read_samples
+    from pipelines.condition import pool_grid
+
+    m = load_manifest(dataset)
+    table = load_file(dataset / m["embedder"]["instructions"]["path"])["sentence"]
+    index = json.loads((dataset / m["embedder"]["instructions"]["index"]).read_text())
+    want = {"side.emb.npy", "wrist.emb.npy", "privileged.npy", "instruction.txt", "meta.json"}
+    feats, priv, tasks, eps = [], [], [], []
+    for shard in m["shards"]:
+        for _, s in read_samples(dataset / shard["path"], lambda k, x: x in want):
+            frames = [pool_grid(decode_npy(s[f"{c}.emb.npy"]).astype(np.float32), grid).ravel() for c in ("side", "wrist")]
+            feats.append(np.concatenate([*frames, table[index[s["instruction.txt"].decode()]]]))
+            priv.append(decode_npy(s["privileged.npy"]).astype(np.float32))
+            meta = json.loads(s["meta.json"])
+            eps.append(meta["episode"])
+            tasks.append(meta["episode"].rsplit("_", 2)[0])
+    return {"x": np.stack(feats), "priv": np.stack(priv), "task": np.array(tasks), "episode": np.array(eps)}
+
+
+def targets(priv: np.ndarray) -> dict[str, np.ndarray]:
+    """objects: every object's xy [n, 2 n_obj]; target: the named object's xy [n, 2]; identity: one-hot of
+    the named object among the objects of its kind [n, n_kind] (chance 1 / n_kind)."""
+    from dustdata.sim.dustbench.privileged import FEATURES
+
+    col = {f: i for i, f in enumerate(FEATURES)}
+    valid = priv[0, :, col["valid"]] > 0.5          # the same slots are real for every sample of one task
+    xy = priv[:, valid][:, :, [col["x_dm"], col["y_dm"]]]
+    role = priv[:, valid, col["role:target"]]
+    kind = priv[0, valid][:, [i for f, i in col.items() if f.startswith("kind:")]].argmax(1)
+    target_slot = role.argmax(1)
+    same = kind == kind[target_slot[0]]
+    n = len(priv)
+    return {"objects": xy.reshape(n, -1), "target": xy[np.arange(n), target_slot],
+            "identity": np.eye(valid.sum())[target_slot][:, same]}
+
+
+def standardize(x_tr: np.ndarray, x_te: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    keep = x_tr.std(0) > 1e-6
+    mu, sd = x_tr[:, keep].mean(0), x_tr[:, keep].std(0)
+    return (x_tr[:, keep] - mu) / sd, (x_te[:, keep] - mu) / sd
+
+
+def ridge(x_tr, y_tr, x_te, ep_tr) -> np.ndarray:
+    """Dual-form ridge; lambda chosen on a held-out fifth of the training episodes, then refitted."""
+    names = np.unique(ep_tr)
+    val = np.isin(ep_tr, np.random.default_rng(0).choice(names, max(1, len(names) // 5), replace=False))
+
+    def fit(a, b, c, lam):
+        a1, c1 = np.hstack([a, np.ones((len(a), 1))]), np.hstack([c, np.ones((len(c), 1))])
+        return c1 @ (a1.T @ np.linalg.solve(a1 @ a1.T + lam * np.eye(len(a1)), b - b.mean(0))) + b.mean(0)
+
+    scores = [(float(((fit(x_tr[~val], y_tr[~val], x_tr[val], lam) - y_tr[val]) ** 2).mean()), lam) for lam in LAMBDAS]
+    return fit(x_tr, y_tr, x_te, min(scores)[1])
+
+
+def mlp(x_tr, y_tr, x_te, seed: int = 0, epochs: int = 400) -> np.ndarray:
+    """PCA to 256 dims (fitted on train), then a 2-layer MLP (256 hidden, dropout, weight decay), full batch."""
+    import torch
+
+    u, s, vt = np.linalg.svd(x_tr - x_tr.mean(0), full_matrices=False)
+    comps = vt[:256]
+    p_tr, p_te = (x_tr - x_tr.mean(0)) @ comps.T, (x_te - x_tr.mean(0)) @ comps.T
+    sd = p_tr.std(0) + 1e-6
+    mu_y, sd_y = y_tr.mean(0), y_tr.std(0) + 1e-6
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(p_tr.shape[1], 256), torch.nn.GELU(), torch.nn.Dropout(0.2),
+                              torch.nn.Linear(256, y_tr.shape[1]))
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.05)
+    a = torch.tensor(p_tr / sd, dtype=torch.float32)
+    b = torch.tensor((y_tr - mu_y) / sd_y, dtype=torch.float32)
+    for _ in range(epochs):
+        opt.zero_grad()
+        torch.nn.functional.mse_loss(net(a), b).backward()
+        opt.step()
+    net.eval()
+    with torch.no_grad():
+        return net(torch.tensor(p_te / sd, dtype=torch.float32)).numpy() * sd_y + mu_y
+
+
+def r2(pred: np.ndarray, y: np.ndarray) -> float:
+    """Mean over output columns of 1 - SSE / SST (held-out variance)."""
+    return float(np.mean(1 - ((pred - y) ** 2).sum(0) / ((y - y.mean(0)) ** 2).sum(0).clip(1e-12)))
+
+
+def probes(out: Path, d: dict[str, Path], tower: str = "tiny") -> dict:
+    from dustdata.sim.dustbench import TASKS
+
+    path = out / "diagnose" / f"probes-{tower}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    result: dict = {"tower": tower, "grids": {}}
+    for grid in GRIDS:
+        tr, te = probe_table(d["robot-priv"], grid), probe_table(d["robot_heldout-priv"], grid)
+        rows = {}
+        for task in TASKS:
+            a, b = tr["task"] == task, te["task"] == task
+            x_tr, x_te = standardize(tr["x"][a], te["x"][b])
+            y_tr, y_te = targets(tr["priv"][a]), targets(te["priv"][b])
+            row = {"train": int(a.sum()), "test": int(b.sum()), "features": x_tr.shape[1]}
+            for name, fn in (("ridge", lambda x, y: ridge(x_tr, y, x_te, tr["episode"][a])),
+                             ("mlp", lambda x, y: mlp(x_tr, y, x_te))):
+                for what in ("objects", "target"):
+                    row[f"{name}_{what}_r2"] = round(r2(fn(x_tr, y_tr[what]), y_te[what]), 3)
+                ident = fn(x_tr, y_tr["identity"])
+                row[f"{name}_identity_acc"] = round(float((ident.argmax(1) == y_te["identity"].argmax(1)).mean()), 3)
+            row["identity_chance"] = round(1 / y_te["identity"].shape[1], 3)
+            rows[task] = row
+            print(f"probe grid {grid} {task}: {row}", flush=True)
+        result["grids"][str(grid)] = rows
+    save(path, result)
+    return result
+
+
+# -------------------------------------------------------------------------------------- open loop
+
+def open_loop(out: Path, run: Path, held_out: Path, batches: int = 30) -> float:
+    """Mean squared error of 4-step sampled chunks vs the recorded ones on held-out demos (normalized)."""
+    import torch
+
+    from pipelines import checkpoint
+    from pipelines.config import TrainConfig
+    from pipelines.data import make_loader
+    from pipelines.policy import Policy
+    from pipelines.train import mixture_spec
+
+    path = out / "diagnose" / f"openloop-{run.name}.json"
+    if path.exists():
+        return json.loads(path.read_text())["mse"]
+    cfg = TrainConfig(**{k: v for k, v in json.loads((run / "run.json").read_text())["config"].items()})
+    spec = mixture_spec(cfg, [{"path": str(held_out)}])
+    model = Policy.load(run).model
+    g = torch.Generator().manual_seed(0)
+    err, count = 0.0, 0
+    with torch.no_grad():
+        for _, batch in zip(range(batches), make_loader(spec, 32, num_workers=0, seed=3)):
+            a = model.sample(batch, steps=4, generator=g)["action"]
+            m = batch["action_mask"]
+            err += float(((a - batch["action"]) ** 2)[m].sum())
+            count += int(m.sum())
+    save(path, {"run": str(run), "held_out": str(held_out), "checkpoint": str(checkpoint.resolve(run)),
+                "mse": err / count, "values": count})
+    return err / count
+
+
+# ----------------------------------------------------------------------------------------- report
+
+def save(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1) + "\n")
+    tmp.replace(path)
+
+
+def pct(entry: dict) -> str:
+    lo, hi = entry["ci95"]
+    return f"{100 * entry['rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def report(out: Path, args, seeds: list[int]) -> str:
+    from dustdata.sim.dustbench import CATEGORIES, TASKS
+    from report import cpu_model
+
+    diag = out / "diagnose"
+    lines = ["# DustBench diagnosis", "",
+             f"Written by `bench/diagnose.py` ({time.strftime('%Y-%m-%d %H:%M')}, CPU: {cpu_model()}). Data: 25 expert "
+             "demos per task (seeds 0..24, the demo's and the reproduction's), 5 held-out demos per task (seeds "
+             f"30000..). Training: preset `small`, batch 32, lr 3e-4, {args.steps} steps, from scratch; evaluation: "
+             f"seed set 0, {args.episodes} episodes per task, N_A = 4, exec horizon k/2. Success % [95% Wilson].", ""]
+    h = json.loads((diag / "harness.json").read_text()) if (diag / "harness.json").exists() else None
+    if h:
+        lines += ["## 1. The harness", "",
+                  f"The scripted expert closed-loop on the evaluation seeds, and every recorded demo replayed through "
+                  f"the evaluator's rollout loop as chunks of {h['chunk']} (normalized, de-normalized, gripper "
+                  f"binarized), {h['exec_horizon']} executed per plan.", "",
+                  "| task | expert, eval seeds | demos replayed: successes | largest state gap (m) |", "|---|---|---|---|"]
+        for t in TASKS:
+            r = h["replay"][t]
+            lines.append(f"| {t} | {pct(h['expert'][t])} | {r['successes']} / {r['episodes']} | {r['max_state_gap']:.1e} |")
+        n = sum(r["episodes"] for r in h["replay"].values())
+        s = sum(r["successes"] for r in h["replay"].values())
+        lines += [f"| all | {pct(h['expert']['overall'])} | {s} / {n} | |", ""]
+    evals = {}
+    for model in MODELS:
+        for cond in CONDITIONS:
+            for seed in seeds:
+                res = out / "eval" / run_dir(out, model, cond, seed).name / "results.json"
+                if res.exists():
+                    evals[(model, cond, seed)] = json.loads(res.read_text())["settings"][0]
+    if evals:
+        cats = [c for c in CATEGORIES]
+        lines += ["## 2. Privileged ceiling vs the vision policy", "",
+                  "vision: frozen `tiny` tower tokens (side, wrist; grid 4) + MiniLM instruction tokens, as the "
+                  "reproduction; privileged: the object tokens of dustdata/sim/dustbench/privileged.py (no frames, no "
+                  "text). Same heads, data, steps and evaluation seeds.", "",
+                  "| model | condition | seed | " + " | ".join(TASKS) + " | " + " | ".join(cats) + " | overall | "
+                  "train action loss (last 20%) | held-out action MSE |", "|" + "---|" * (len(TASKS) + len(cats) + 6)]
+        for (model, cond, seed), row in sorted(evals.items()):
+            run = run_dir(out, model, cond, seed)
+            ol = diag / f"openloop-{run.name}.json"
+            mse = f"{json.loads(ol.read_text())['mse']:.4f}" if ol.exists() else ""
+            lines.append(f"| {model} | {cond} | {seed} | " + " | ".join(pct(row["tasks"][t]) for t in TASKS) + " | "
+                         + " | ".join(pct(row["categories"][c]) for c in cats) + f" | {pct(row['overall'])} | "
+                         f"{train_loss(run):.4f} | {mse} |")
+        lines.append("")
+        for model in MODELS:
+            for seed in seeds:
+                v, p = evals.get((model, "vision", seed)), evals.get((model, "privileged", seed))
+                if v and p and p["overall"]["rate"] > 0:
+                    lines.append(f"- {model}, seed {seed}: vision / privileged overall success = "
+                                 f"{v['overall']['rate'] / p['overall']['rate']:.2f} (target >= 0.8)")
+        lines.append("")
+    for tower_file in sorted(diag.glob("probes-*.json")):
+        pr = json.loads(tower_file.read_text())
+        lines += [f"## 3. What the frozen features hold (tower `{pr['tower']}`)", "",
+                  "Held-out R^2 (objects: every object's xy; target: the named object's xy) and accuracy of the named "
+                  "object's identity among the objects of its kind, from the side + wrist frame tokens and the "
+                  "instruction's sentence vector; fitted per task on the training demos, scored on the held-out demos.", "",
+                  "| grid | task | train / test samples | ridge objects | ridge target | ridge identity | MLP objects | "
+                  "MLP target | MLP identity | chance |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for grid, rows in pr["grids"].items():
+            for t, r in rows.items():
+                lines.append(f"| {grid} | {t} | {r['train']} / {r['test']} | {r['ridge_objects_r2']:.2f} | "
+                             f"{r['ridge_target_r2']:.2f} | {r['ridge_identity_acc']:.2f} | {r['mlp_objects_r2']:.2f} | "
+                             f"{r['mlp_target_r2']:.2f} | {r['mlp_identity_acc']:.2f} | {r['identity_chance']:.2f} |")
+        lines.append("")
+    notes = REPO / "bench" / "diagnosis_notes.md"
+    if notes.exists():
+        lines += [notes.read_text().rstrip(), ""]
+    text = "\n".join(lines)
+    (REPO / "bench" / "DIAGNOSIS.md").write_text(text)
+    return text
+
+
+def train_loss(run: Path) -> float:
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    rows = [r["loss_action"] for r in rows if "loss_action" in r]
+    return float(np.mean(rows[-max(1, len(rows) // 5):]))
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=REPO / "out" / "diag")
+    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task (seed set 0)")
+    p.add_argument("--seeds", type=int, default=1, help="training seeds of each ceiling run")
+    p.add_argument("--stages", default=",".join(STAGES))
+    p.add_argument("--models", default=",".join(MODELS))
+    p.add_argument("--report-only", action="store_true")
+    args = p.parse_args()
+    seeds = list(range(args.seeds))
+    if not args.report_only:
+        d = data(args.out)
+        stages = args.stages.split(",")
+        if "harness" in stages:
+            harness(args.out, d, args.episodes)
+            report(args.out, args, seeds)
+        if "probes" in stages:
+            probes(args.out, d)
+            report(args.out, args, seeds)
+        for seed in seeds:
+            for cond in ("privileged", "vision"):
+                for model in args.models.split(","):
+                    if "ceiling" in stages:
+                        run = train(args.out, d, model, cond, seed, args.steps)
+                        closed_loop(args.out, run, args.episodes)
+                    if "openloop" in stages and (run_dir(args.out, model, cond, seed) / "summary.json").exists():
+                        held = d["robot_heldout-priv"] if cond == "privileged" else d["robot_heldout"]
+                        open_loop(args.out, run_dir(args.out, model, cond, seed), held)
+                    report(args.out, args, seeds)
+    print(report(args.out, args, seeds))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,171 @@
+"""Privileged scene state: what the simulator knows and the cameras must recover, as condition tokens.
+
+    tokens, mask = observe(env)          # float32 [MAX_OBJECTS, DIM], bool [MAX_OBJECTS]
+    annotate("data/robot", "data/robot-privileged")   # the dataset again, + {key}.privileged.npy per sample
+
+One token per object of the task's scene: the task (one-hot), the object's kind and role (one-hot),
+its position (centred on the workspace, in dm), the sine and cosine of its yaw, and its joint as a
+fraction of its travel (a drawer's slide over 14 cm, a button cap's over 1 cm). The role says which object the instruction names
+(`target`), where it must go (`goal`), or neither (`other`): the token set carries everything the
+instruction and the frames do, with no perception left to learn. A policy trained on it is the
+privileged ceiling of the same head and data (bench/diagnose.py). The last channel is 1 on real
+tokens; padding tokens are all zero.
+
+`annotate` gets the states by replaying each recorded episode in DustBench: the episode's seed and
+task (from its source file `<task>_<seed>.mcap`) lay out the scene, and the recorded actions are
+executed one per control step. The replayed robot state is checked against the recorded one at every
+step, so a dataset that does not replay (another simulator version, a misaligned action) is refused
+with the episode and step rather than annotated with the wrong scene.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+
+from dustdata.sim.dustbench.tasks import TASK_LIST, free_qpos, joint_q, yaw_of
+
+KINDS = ("cube", "bowl", "drawer", "block", "zone", "button")
+ROLES = ("target", "goal", "other")
+TASK_NAMES = tuple(t.name for t in TASK_LIST)
+MAX_OBJECTS = 5
+CENTRE = np.array([0.45, 0.0, 0.0])
+FEATURES = (*(f"task:{t}" for t in TASK_NAMES), *(f"kind:{k}" for k in KINDS), *(f"role:{r}" for r in ROLES),
+            "x_dm", "y_dm", "z_dm", "sin_yaw", "cos_yaw", "joint", "valid")
+DIM = len(FEATURES)
+MEMBER = "privileged.npy"
+TRAVEL = {"drawer": 0.14, "button": 0.01}   # m: what `joint` is a fraction of
+REPLAY_TOL = 2e-3   # m (or closure): the largest gap allowed between a replayed and a recorded state
+
+
+class PrivilegedError(ValueError):
+    """A dataset cannot be annotated; one line naming the episode and step."""
+
+
+def _objects(env) -> list[tuple[str, str, np.ndarray, float, float]]:
+    """(kind, role, xyz, yaw, joint) of every object of the scene, in a fixed order per task."""
+    lay, task = env.layout, env.task
+
+    def free(name: str):
+        pose = free_qpos(env, name)
+        return pose[:3].copy(), yaw_of(pose[3:])
+
+    def fixed(xy) -> np.ndarray:
+        return np.array([*xy, 0.0])
+
+    out = []
+    if task == "pick_place_bowl":
+        for i in range(len(lay["cubes"])):
+            xyz, yaw = free(f"cube{i}")
+            out.append(("cube", "target" if i == lay["target"] else "other", xyz, yaw, 0.0))
+        for i, xy in enumerate(lay["bowls"]):
+            out.append(("bowl", "goal" if i == lay["bowl"] else "other", fixed(xy), 0.0, 0.0))
+    elif task == "stack_cube":
+        for i in range(len(lay["cubes"])):
+            xyz, yaw = free(f"cube{i}")
+            role = "target" if i == lay["target"] else "goal" if i == lay["bottom"] else "other"
+            out.append(("cube", role, xyz, yaw, 0.0))
+    elif task in ("open_drawer", "close_drawer"):
+        for i, xy in enumerate(lay["cabinets"]):
+            out.append(("drawer", "target" if i == lay["target"] else "other", fixed(xy), 0.0,
+                        joint_q(env, f"drawer{i}")))
+    elif task == "push_zone":
+        for i in range(2):
+            xyz, yaw = free(f"block{i}")
+            out.append(("block", "target" if i == lay["target"] else "other", xyz, yaw, 0.0))
+        for i, xy in enumerate(lay["zones"]):
+            out.append(("zone", "goal" if i == lay["zone"] else "other", fixed(xy), 0.0, 0.0))
+    elif task == "press_button":
+        for i, xy in enumerate(lay["buttons"]):
+            out.append(("button", "target" if i == lay["target"] else "other", fixed(xy), 0.0,
+                        joint_q(env, f"button{i}")))
+    else:
+        raise PrivilegedError(f"no privileged state for task {task!r}")
+    return out
+
+
+def observe(env) -> tuple[np.ndarray, np.ndarray]:
+    """The scene now as (tokens float32 [MAX_OBJECTS, DIM], mask bool [MAX_OBJECTS])."""
+    tokens = np.zeros((MAX_OBJECTS, DIM), np.float32)
+    task = TASK_NAMES.index(env.task)
+    nk, nr = len(TASK_NAMES), len(KINDS)
+    for j, (kind, role, xyz, yaw, q) in enumerate(_objects(env)):
+        row = tokens[j]
+        row[task] = 1
+        row[nk + KINDS.index(kind)] = 1
+        row[nk + nr + ROLES.index(role)] = 1
+        row[-7:-4] = (np.asarray(xyz) - CENTRE) * 10
+        row[-4:-2] = math.sin(yaw), math.cos(yaw)
+        row[-2] = q / TRAVEL.get(kind, 1.0)
+        row[-1] = 1
+    return tokens, tokens[:, -1] > 0.5
+
+
+SOURCE = re.compile(r"(?P<task>[a-z_]+)_(?P<seed>\d+)\.mcap$")
+
+
+def episode_source(source: str) -> tuple[str, int]:
+    """`<task>_<seed>.mcap` (the recorder's name) -> (task, seed)."""
+    m = SOURCE.search(Path(source).name)
+    if m is None or m["task"] not in TASK_NAMES:
+        raise PrivilegedError(f"{source}: not a DustBench recording name (<task>_<seed>.mcap)")
+    return m["task"], int(m["seed"])
+
+
+def replay(task: str, embodiment: str, seed: int, states: np.ndarray, actions: np.ndarray, where: str = ""
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Replay one recorded episode (states [T, d_s], actions [T, d_a]: the ones taken at each step) ->
+    the privileged tokens [T, MAX_OBJECTS, DIM] and masks [T, MAX_OBJECTS] seen at each step."""
+    from dustdata.sim.dustbench.env import make_env
+
+    env = make_env(task, embodiment, seed)
+    try:
+        env.reset(render=False)
+        tokens, masks = [], []
+        for t in range(len(states)):
+            gap = float(np.max(np.abs(env.state() - states[t])))
+            if gap > REPLAY_TOL:
+                raise PrivilegedError(f"{where}: step {t}: the replayed state differs from the recorded one by "
+                                      f"{gap:.4f} (tolerance {REPLAY_TOL}); the recording does not replay here")
+            tok, mask = observe(env)
+            tokens.append(tok)
+            masks.append(mask)
+            env.step(actions[t], render=False)
+    finally:
+        env.close()
+    return np.stack(tokens), np.stack(masks)
+
+
+def annotate(dataset, out) -> dict:
+    """Write `dataset` again into `out` with `{key}.privileged.npy` (float16 [MAX_OBJECTS, DIM]) per sample."""
+    from dustdata.samples import decode_npy, encode_npy
+    from dustdata.shards.manifest import read_episodes
+    from dustdata.shards.rewrite import add_members
+
+    rows = {r["uid"]: r for r in read_episodes(dataset)}
+
+    def members(samples: list[tuple[str, dict[str, bytes]]]) -> list[dict[str, bytes]]:
+        by_episode: dict[str, list[int]] = {}
+        metas = [json.loads(m["meta.json"]) for _, m in samples]
+        for j, meta in enumerate(metas):
+            by_episode.setdefault(meta["episode"], []).append(j)
+        out_members: list[dict[str, bytes]] = [{} for _ in samples]
+        for episode, idx in by_episode.items():
+            row = rows.get(episode)
+            if row is None:
+                raise PrivilegedError(f"{dataset}: episode {episode} is not in episodes.parquet")
+            task, seed = episode_source(row["source"])
+            states = np.stack([decode_npy(samples[j][1]["state.npy"]) for j in idx])
+            actions = np.stack([decode_npy(samples[j][1]["action.npy"])[0] for j in idx])
+            tokens, _ = replay(task, metas[idx[0]]["embodiment"], seed, states, actions,
+                               where=f"{dataset}: episode {episode} ({Path(row['source']).name})")
+            for j, tok in zip(idx, tokens):
+                out_members[j] = {MEMBER: encode_npy(tok.astype(np.float16))}
+        return out_members
+
+    info = {"source": "dustbench", "tokens": MAX_OBJECTS, "dim": DIM, "features": list(FEATURES)}
+    return add_members(dataset, out, members, manifest_update={"privileged": info},
+                       desc="replaying for privileged state")
