@@ -40,30 +40,62 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from pipelines.demo import CONFIGS, FULL, ROBOT, Source, prepare  # noqa: E402
 
-STAGES = ("harness", "ceiling", "probes", "openloop")
+STAGES = ("harness", "ceiling", "probes", "openloop")   # and "horizon", "changes" (--variants)
 MODELS = ("dust", "groot_dit")
 CONDITIONS = ("vision", "privileged")
 GRIDS = (4, 8)
+HORIZONS = (1, 2, 8)   # exec horizons tried beside the default k // 2 = 4 (stage `horizon`)
 HELD_OUT_SEED = 30_000
 LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
+TOWER_FIT = {"steps": 1500, "batch_size": 64}   # dustdata tower fit's defaults otherwise (128 wide, 4 layers)
+# One change each against `base` (the reproduction's recipe), the same for every model: name -> (tower, config).
+VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": ("mae", {}),
+            "mae_grid8": ("mae", {"vision_grid": 8}), "steps6000": ("tiny", {"steps": 6000}),
+            # self-attention over Phi_t before the head (GR00T's vl_self_attention): the frame and instruction
+            # tokens meet there, as a VLM's fused tokens would have; `small` has none
+            "fuse2": ("tiny", {"arch": {"cond_layers": 2, "cond_width": 128}})}
 
 
 # ------------------------------------------------------------------------------------------ data
 
-def data(out: Path, tower: str = "tiny") -> dict[str, Path]:
-    """The robot demos and held-out demos, embedded, and both again with privileged scene tokens."""
-    from dustdata.sim.dustbench.privileged import annotate
-
+def data(out: Path) -> dict[str, Path]:
+    """The robot demos and held-out demos, embedded with `tiny`, and both again with privileged scene tokens."""
     got = prepare(out, FULL, {"robot": Source("mcap", ROBOT, FULL.robot_episodes, 0),
                               "robot_heldout": Source("mcap", ROBOT, 5, HELD_OUT_SEED)})
     for name in list(got):
-        priv = out / "data" / f"{name}-priv"
-        if not (priv / "manifest.json").exists():
-            import shutil
+        got[f"{name}-priv"] = privileged(got[name], out / "data" / f"{name}-priv")
+    return got
 
-            shutil.rmtree(priv, ignore_errors=True)
-            annotate(got[name], priv)
-        got[f"{name}-priv"] = priv
+
+def privileged(src: Path, dst: Path) -> Path:
+    import shutil
+
+    from dustdata.sim.dustbench.privileged import annotate
+
+    if not (dst / "manifest.json").exists():
+        shutil.rmtree(dst, ignore_errors=True)
+        annotate(src, dst)
+    return dst
+
+
+def tower_data(out: Path, d: dict[str, Path], tower: str) -> dict[str, Path]:
+    """The same demos embedded with another frozen tower: `mae` is fitted here by `dustdata tower fit` on the
+    training demos' frames (never the held-out ones)."""
+    from dustdata.embed.run import embed
+    from dustdata.embed.tower import FitConfig, fit
+
+    if tower == "tiny":
+        return d
+    if tower != "mae":
+        raise SystemExit(f"unknown tower {tower!r} (tiny, mae)")
+    folder = out / "towers" / tower
+    fit(out / "data" / "robot-raw", folder, cfg=FitConfig(**TOWER_FIT))
+    got = {}
+    for name in ("robot", "robot_heldout"):
+        emb = out / "data" / f"{name}-{tower}"
+        if not (emb / "manifest.json").exists():
+            embed(out / "data" / f"{name}-raw", emb, embedder=f"siglip:{folder}", workers=2)
+        got[name], got[f"{name}-priv"] = emb, privileged(emb, out / "data" / f"{name}-{tower}-priv")
     return got
 
 
@@ -151,21 +183,24 @@ def harness(out: Path, d: dict[str, Path], episodes: int) -> dict:
 
 # --------------------------------------------------------------------------------------- ceiling
 
-def run_dir(out: Path, model: str, condition: str, seed: int) -> Path:
-    return out / "runs" / f"{model}-{condition}-s{seed}"
+def run_dir(out: Path, model: str, condition: str, seed: int, variant: str = "base") -> Path:
+    return out / "runs" / f"{model}-{condition}{'' if variant == 'base' else '-' + variant}-s{seed}"
 
 
-def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, steps: int) -> Path:
+def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, steps: int,
+          variant: str = "base") -> Path:
     from pipelines.config import load
     from pipelines.train import Trainer
 
-    run = run_dir(out, model, condition, seed)
+    run = run_dir(out, model, condition, seed, variant)
     if not (run / "summary.json").exists():
+        tower, change = VARIANTS[variant]
+        d = tower_data(out, d, tower)
         base = tomllib.loads((CONFIGS / "demo_joint.toml").read_text())
         path = d["robot-priv"] if condition == "privileged" else d["robot"]
         cfg = load(base={**base, "out": str(run), "model": model, "init_from": "", "steps": steps, "seed": seed,
                          "data": [{"path": str(path)}], "log_every": 100,
-                         "condition": "privileged" if condition == "privileged" else "embedded"})
+                         "condition": "privileged" if condition == "privileged" else "embedded", **change})
         print(f"\n== train {run.name}: {steps} steps", flush=True)
         t0 = time.time()
         Trainer(cfg, resume=True).fit()
@@ -173,14 +208,16 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
     return run
 
 
-def closed_loop(out: Path, run: Path, episodes: int) -> dict:
+def closed_loop(out: Path, run: Path, episodes: int, exec_horizon: int | None = None) -> dict:
+    """The run on the evaluation seeds; exec_horizon None is the evaluator's default (k // 2)."""
     from dustdata.sim.dustbench import TASKS
     from pipelines.evaluate import evaluate
 
-    res = out / "eval" / run.name / "results.json"
+    res = out / "eval" / run.name / ("" if exec_horizon is None else f"h{exec_horizon}") / "results.json"
     if not res.exists():
-        print(f"\n== eval {run.name}", flush=True)
-        evaluate(run, tasks=list(TASKS), embodiment=ROBOT, episodes=episodes, seeds=(0,), workers=2, out=res.parent)
+        print(f"\n== eval {run.name} exec horizon {exec_horizon or 'default'}", flush=True)
+        evaluate(run, tasks=list(TASKS), embodiment=ROBOT, episodes=episodes, seeds=(0,), workers=2, out=res.parent,
+                 exec_horizon=exec_horizon)
     return json.loads(res.read_text())["settings"][0]
 
 
@@ -283,6 +320,7 @@ def probes(out: Path, d: dict[str, Path], tower: str = "tiny") -> dict:
     path = out / "diagnose" / f"probes-{tower}.json"
     if path.exists():
         return json.loads(path.read_text())
+    d = tower_data(out, d, tower)
     result: dict = {"tower": tower, "grids": {}}
     for grid in GRIDS:
         tr, te = probe_table(d["robot-priv"], grid), probe_table(d["robot_heldout-priv"], grid)
@@ -418,6 +456,35 @@ def report(out: Path, args, seeds: list[int]) -> str:
                              f"{r['ridge_target_r2']:.2f} | {r['ridge_identity_acc']:.2f} | {r['mlp_objects_r2']:.2f} | "
                              f"{r['mlp_target_r2']:.2f} | {r['mlp_identity_acc']:.2f} | {r['identity_chance']:.2f} |")
         lines.append("")
+    changes = {v: json.loads(res.read_text())["settings"][0] for v in VARIANTS
+               if (res := out / "eval" / run_dir(out, "dust", "vision", 0, v).name / "results.json").exists()}
+    if len(changes) > 1 and "base" in changes:
+        base = changes["base"]["overall"]["rate"]
+        lines += ["## 4. Changes, each alone (`dust`, vision condition, seed 0)", "",
+                  "| change | tower | config | " + " | ".join(CATEGORIES) + " | overall | vs base (points) | "
+                  "held-out action MSE | train wall (s) |", "|---|---|---|" + "---|" * (len(CATEGORIES) + 4)]
+        for v, row in changes.items():
+            run = run_dir(out, "dust", "vision", 0, v)
+            ol = diag / f"openloop-{run.name}.json"
+            mse = f"{json.loads(ol.read_text())['mse']:.4f}" if ol.exists() else ""
+            wall = (run / "wall_s.txt").read_text().strip() if (run / "wall_s.txt").exists() else ""
+            tower, change = VARIANTS[v]
+            lines.append(f"| {v} | {tower} | {json.dumps(change) if change else '(reproduction)'} | "
+                         + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} | "
+                         f"{100 * (row['overall']['rate'] - base):+.0f} | {mse} | {wall} |")
+        lines.append("")
+    hz = {(cond, h): json.loads(res.read_text())["settings"][0] for cond in CONDITIONS for h in HORIZONS
+          if (res := out / "eval" / run_dir(out, "dust", cond, 0).name / f"h{h}" / "results.json").exists()}
+    if hz:
+        lines += ["## 5. Exec horizon (eval only, the same `dust` runs, seed 0)", "",
+                  "| condition | exec horizon | " + " | ".join(CATEGORIES) + " | overall | act calls |",
+                  "|---|---|" + "---|" * (len(CATEGORIES) + 2)]
+        for cond in CONDITIONS:
+            rows = [(4, evals.get(("dust", cond, 0)))] + [(h, hz.get((cond, h))) for h in HORIZONS]
+            for h, row in sorted((h, r) for h, r in rows if r):
+                lines.append(f"| {cond} | {h} | " + " | ".join(pct(row["categories"][c]) for c in CATEGORIES)
+                             + f" | {pct(row['overall'])} | {row['act_calls']} |")
+        lines.append("")
     notes = REPO / "bench" / "diagnosis_notes.md"
     if notes.exists():
         lines += [notes.read_text().rstrip(), ""]
@@ -440,6 +507,9 @@ def main() -> int:
     p.add_argument("--seeds", type=int, default=1, help="training seeds of each ceiling run")
     p.add_argument("--stages", default=",".join(STAGES))
     p.add_argument("--models", default=",".join(MODELS))
+    p.add_argument("--towers", default="tiny", help="towers the probes read (tiny, mae)")
+    p.add_argument("--variants", default="", help=f"stage `changes`: recipe changes to train and evaluate with "
+                   f"`dust` on vision, each alone ({', '.join(v for v in VARIANTS if v != 'base')})")
     p.add_argument("--report-only", action="store_true")
     args = p.parse_args()
     seeds = list(range(args.seeds))
@@ -450,18 +520,31 @@ def main() -> int:
             harness(args.out, d, args.episodes)
             report(args.out, args, seeds)
         if "probes" in stages:
-            probes(args.out, d)
-            report(args.out, args, seeds)
+            for tower in args.towers.split(","):
+                probes(args.out, d, tower)
+                report(args.out, args, seeds)
         for seed in seeds:
             for cond in ("privileged", "vision"):
                 for model in args.models.split(","):
                     if "ceiling" in stages:
-                        run = train(args.out, d, model, cond, seed, args.steps)
-                        closed_loop(args.out, run, args.episodes)
+                        closed_loop(args.out, train(args.out, d, model, cond, seed, args.steps), args.episodes)
                     if "openloop" in stages and (run_dir(args.out, model, cond, seed) / "summary.json").exists():
                         held = d["robot_heldout-priv"] if cond == "privileged" else d["robot_heldout"]
                         open_loop(args.out, run_dir(args.out, model, cond, seed), held)
                     report(args.out, args, seeds)
+        if "horizon" in stages:   # eval only: the same runs re-planning more or less often
+            for cond in CONDITIONS:
+                run = run_dir(args.out, "dust", cond, 0)
+                if (run / "summary.json").exists():
+                    for h in HORIZONS:
+                        closed_loop(args.out, run, args.episodes, h)
+                        report(args.out, args, seeds)
+        if "changes" in stages:
+            for variant in [v for v in args.variants.split(",") if v]:
+                run = train(args.out, d, "dust", "vision", 0, VARIANTS[variant][1].get("steps", args.steps), variant)
+                closed_loop(args.out, run, args.episodes)
+                open_loop(args.out, run, tower_data(args.out, d, VARIANTS[variant][0])["robot_heldout"])
+                report(args.out, args, seeds)
     print(report(args.out, args, seeds))
     return 0
 

@@ -27,7 +27,7 @@ from dust_model.encoders import Encoders
 
 def _dit(cfg: DustConfig) -> nn.ModuleList:
     depth = cfg.mmdit_layers + cfg.dit_layers
-    return nn.ModuleList(DiTBlock(cfg.width, cfg.heads, cfg.ff_mult, interleaved(i), cfg.cond_dim) for i in range(depth))
+    return nn.ModuleList(DiTBlock(cfg.width, cfg.heads, cfg.ff_mult, interleaved(i), cfg.cond_out) for i in range(depth))
 
 
 class GrootDiT(nn.Module):

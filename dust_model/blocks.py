@@ -211,18 +211,21 @@ class FinalLayer(nn.Module):
 
 
 class CondEncoder(nn.Module):
-    """LayerNorm of Phi_t, then optional self-attention layers over it (GR00T's vlln + vl_self_attention)."""
+    """LayerNorm of Phi_t, then optional self-attention layers over it (GR00T's vlln + vl_self_attention);
+    with `width` the tokens are first projected to that width (cheaper layers, and what the blocks read)."""
 
-    def __init__(self, cond_dim: int, layers: int, heads: int):
+    def __init__(self, cond_dim: int, layers: int, heads: int, width: int = 0):
         super().__init__()
         self.norm = nn.LayerNorm(cond_dim)
-        heads = math.gcd(cond_dim, heads)
-        self.layers = nn.ModuleList(nn.TransformerEncoderLayer(cond_dim, heads, 4 * cond_dim, dropout=0.0,
-                                                               activation="gelu", batch_first=True, norm_first=True)
+        self.proj = nn.Linear(cond_dim, width) if width else nn.Identity()
+        d = width or cond_dim
+        heads = math.gcd(d, heads)
+        self.layers = nn.ModuleList(nn.TransformerEncoderLayer(d, heads, 4 * d, dropout=0.0, activation="gelu",
+                                                               batch_first=True, norm_first=True)
                                     for _ in range(layers))
 
     def forward(self, cond: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        cond = self.norm(cond)
+        cond = self.proj(self.norm(cond))
         for layer in self.layers:
             cond = layer(cond, src_key_padding_mask=~mask)
         return cond

@@ -23,6 +23,7 @@ class DustConfig:
     ff_mult: int = 4
     hidden: int = 128              # hidden width of the per-embodiment state/action encoders and decoders
     cond_layers: int = 0           # self-attention layers over the condition before the head (GR00T's vl_self_attention)
+    cond_width: int = 0            # project the condition to this width first (0: keep D_c)
     future_tokens: int = 16        # learnable future tokens of the GR00T-style DiT and FLARE
     num_embodiments: int = 8       # slots of the category-specific layers; embodiment ids must be below it
     # data dimensions
@@ -41,6 +42,11 @@ class DustConfig:
     @property
     def head_dim(self) -> int:
         return self.width // self.heads
+
+    @property
+    def cond_out(self) -> int:
+        """Width of the condition tokens the blocks cross-attend to."""
+        return self.cond_width or self.cond_dim
 
     @property
     def grid(self) -> int:

@@ -22,7 +22,7 @@ class DUST(nn.Module):
     def __init__(self, cfg: DustConfig, joint_tau: bool = False):
         super().__init__()
         self.cfg, self.joint_tau = cfg, joint_tau
-        w, h, f, c = cfg.width, cfg.heads, cfg.ff_mult, cfg.cond_dim
+        w, h, f, c = cfg.width, cfg.heads, cfg.ff_mult, cfg.cond_out
         self.enc = Encoders(cfg)
         self.mmdit = nn.ModuleList(MMDiTBlock(w, h, f, interleaved(i), c) for i in range(cfg.mmdit_layers))
         self.action_dit = nn.ModuleList(DiTBlock(w, h, f, interleaved(i), c) for i in range(cfg.dit_layers))

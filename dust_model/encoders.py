@@ -56,7 +56,7 @@ class Encoders(nn.Module):
         super().__init__()
         n, w = cfg.num_embodiments, cfg.width
         self.num_embodiments = n
-        self.cond = CondEncoder(cfg.cond_dim, cfg.cond_layers, cfg.heads)
+        self.cond = CondEncoder(cfg.cond_dim, cfg.cond_layers, cfg.heads, cfg.cond_width)
         self.state = CategorySpecificMLP(n, cfg.state_dim, cfg.hidden, w)
         self.action = ActionEncoder(cfg)
         self.action_out = CategorySpecificMLP(n, w, cfg.hidden, cfg.action_dim)

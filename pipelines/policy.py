@@ -5,7 +5,8 @@
                        embodiment="dustbench_arm", steps=4, q=1, mode="joint")   # [k, d_a], robot units
 
 Frames are embedded live with the run's vision tower (the one its datasets were embedded with:
-`tiny` is rebuilt from its seed; a real tower needs `vision="siglip:DIR"` and must hash the same),
+`tiny` is rebuilt from its seed; a real tower is loaded from the folder the datasets were embedded
+from, or from `vision="siglip:DIR"`, and must hash the same),
 pooled and laid out exactly as the training loader does (pipelines/condition.py), rounded through
 float16 as the stored embeddings were. The state is normalized with the run's statistics and the
 sampled chunk de-normalized. `reset(seed)` seeds the sampling noise, so an episode is reproducible.
@@ -49,10 +50,13 @@ class Policy:
         model.load_state_dict(checkpoint.load_weights(ckpt, ema=has_ema if ema is None else ema))
         want = meta["embedder"]
         if vision is None:
-            if want.get("backend") != "tiny":
+            if want.get("backend") == "tiny":
+                vision = "tiny"
+            elif want.get("model") and Path(want["model"]).is_dir():   # where it was embedded from; hash checked below
+                vision = f"{want['backend']}:{want['model']}"
+            else:
                 raise PolicyError(f"{ckpt}: its datasets were embedded with {want.get('backend')}:{want.get('model')}; "
                                   f"pass vision='{want.get('backend')}:DIR' (the local checkpoint)")
-            vision = "tiny"
         tower = load_vision(vision, device)
         if tower.weights_sha256 != want.get("weights_sha256"):
             raise PolicyError(f"{vision}: weights differ from the tower the run's datasets were embedded with "

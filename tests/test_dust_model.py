@@ -55,6 +55,19 @@ def test_shapes_and_finite(name):
         assert out["future"].shape == (2, TINY.vision_tokens, TINY.vision_dim)
 
 
+@pytest.mark.parametrize("name", MODELS)
+def test_condition_self_attention_at_its_own_width(name):
+    cfg = preset("tiny", cond_layers=1, cond_width=16)
+    model, batch = seeded(name, cfg), make_batch(cfg)
+    randomize_modulation(model)   # AdaLN-Zero gates the cross-attention off at init
+    assert model.enc.cond.proj.weight.shape == (16, cfg.cond_dim)
+    total, _ = model.loss(batch)
+    total.backward()
+    assert model.enc.cond.layers[0].self_attn.in_proj_weight.grad.abs().sum() > 0   # the fused tokens reach the loss
+    out = model.sample(make_batch(cfg, b=2), steps=2)
+    assert out["action"].shape == (2, cfg.chunk, cfg.action_dim) and torch.isfinite(out["action"]).all()
+
+
 def test_presets_build_and_count():
     counts = {name: parameter_count(build(name, TINY)) for name in MODELS}
     assert counts["dust"] == counts["mmdit_joint"] > counts["dit_decoupled"]   # two streams: two sets of weights

@@ -11,6 +11,9 @@ from dustdata.cli import main
 from dustdata.embed import EmbedError, load_vision
 from dustdata.embed.tower import FitConfig, fit
 from dustdata.shards.manifest import load_manifest
+from pipelines.config import load
+from pipelines.policy import Policy, PolicyError
+from pipelines.train import Trainer
 
 SMALL = FitConfig(hidden=32, layers=1, heads=2, decoder_hidden=32, decoder_layers=1, steps=40, batch_size=8,
                   lr=3e-3, ckpt_every=3, max_frames=200)
@@ -37,12 +40,21 @@ def test_the_fitted_tower_loads_as_a_siglip_checkpoint_and_embeds(make_dataset, 
     assert tower.grid == (16, 16) and tower.dim == 32 and tower.input_size == 32
     frames = np.random.default_rng(0).integers(0, 255, (3, 32, 32, 3), np.uint8)
     assert tower.pooled(frames).shape == (3, 64, 32)
+    assert main(["stats", str(ds)]) == 0
     assert main(["embed", str(ds), "-o", str(tmp_path / "emb"), "--embedder", f"siglip:{out}"]) == 0
     e = load_manifest(tmp_path / "emb")["embedder"]
     assert e["backend"] == "siglip" and e["weights_sha256"] == tower.weights_sha256 and e["dim"] == 32
+    # a run on these embeddings finds its tower where the datasets were embedded from, hash checked
+    Trainer(load(base={"out": str(tmp_path / "run"), "preset": "tiny", "steps": 1, "batch_size": 4, "num_workers": 0,
+                       "data": [{"path": str(tmp_path / "emb")}]})).fit()
+    assert Policy.load(tmp_path / "run").tower.weights_sha256 == tower.weights_sha256
     assert main(argv) == 0   # a finished fit is left as it is
     with pytest.raises(EmbedError, match="fitted with other settings"):
         fit(ds, out, cfg=FitConfig(hidden=32, layers=1, heads=2, steps=2))
+    out.rename(tmp_path / "moved")
+    with pytest.raises(PolicyError, match="pass vision='siglip:DIR'"):
+        Policy.load(tmp_path / "run")
+    assert Policy.load(tmp_path / "run", vision=f"siglip:{tmp_path / 'moved'}").tower.dim == 32
 
 
 def test_a_killed_fit_resumes_to_the_same_weights(make_dataset, tmp_path, monkeypatch):
