@@ -53,7 +53,9 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "mae_grid8": ("mae", {"vision_grid": 8}), "steps6000": ("tiny", {"steps": 6000}),
             # self-attention over Phi_t before the head (GR00T's vl_self_attention): the frame and instruction
             # tokens meet there, as a VLM's fused tokens would have; `small` has none
-            "fuse2": ("tiny", {"arch": {"cond_layers": 2, "cond_width": 128}})}
+            "fuse2": ("tiny", {"arch": {"cond_layers": 2, "cond_width": 128}}),
+            # 100 demos per task instead of 25 (seeds 25..99 added): 4x the layouts to learn where the named object is
+            "demos100": ("tiny", {"demos": 100})}
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -197,9 +199,14 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
         tower, change = VARIANTS[variant]
         d = tower_data(out, d, tower)
         base = tomllib.loads((CONFIGS / "demo_joint.toml").read_text())
-        path = d["robot-priv"] if condition == "privileged" else d["robot"]
+        path = [str(d["robot-priv"] if condition == "privileged" else d["robot"])]
+        if "demos" in change:   # the extra demos, recorded from the seeds after the first 25
+            change = dict(change)
+            extra = change.pop("demos") - FULL.robot_episodes
+            more = prepare(out, FULL, {"robot_more": Source("mcap", ROBOT, extra, FULL.robot_episodes)})["robot_more"]
+            path.append(str(privileged(more, out / "data" / "robot_more-priv") if condition == "privileged" else more))
         cfg = load(base={**base, "out": str(run), "model": model, "init_from": "", "steps": steps, "seed": seed,
-                         "data": [{"path": str(path)}], "log_every": 100,
+                         "data": [{"path": path}], "log_every": 100,
                          "condition": "privileged" if condition == "privileged" else "embedded", **change})
         print(f"\n== train {run.name}: {steps} steps", flush=True)
         t0 = time.time()
@@ -236,17 +243,19 @@ def probe_table(dataset: Path, grid: int) -> dict:
     m = load_manifest(dataset)
     table = load_file(dataset / m["embedder"]["instructions"]["path"])["sentence"]
     index = json.loads((dataset / m["embedder"]["instructions"]["index"]).read_text())
-    want = {"side.emb.npy", "wrist.emb.npy", "privileged.npy", "instruction.txt", "meta.json"}
-    feats, priv, tasks, eps = [], [], [], []
+    want = {"side.emb.npy", "wrist.emb.npy", "privileged.npy", "instruction.txt", "meta.json", "state.npy"}
+    feats, priv, tasks, eps, states = [], [], [], [], []
     for shard in m["shards"]:
         for _, s in read_samples(dataset / shard["path"], lambda k, x: x in want):
             frames = [pool_grid(decode_npy(s[f"{c}.emb.npy"]).astype(np.float32), grid).ravel() for c in ("side", "wrist")]
             feats.append(np.concatenate([*frames, table[index[s["instruction.txt"].decode()]]]))
             priv.append(decode_npy(s["privileged.npy"]).astype(np.float32))
+            states.append(decode_npy(s["state.npy"]))
             meta = json.loads(s["meta.json"])
             eps.append(meta["episode"])
             tasks.append(meta["episode"].rsplit("_", 2)[0])
-    return {"x": np.stack(feats), "priv": np.stack(priv), "task": np.array(tasks), "episode": np.array(eps)}
+    return {"x": np.stack(feats), "priv": np.stack(priv), "task": np.array(tasks), "episode": np.array(eps),
+            "state": np.stack(states)}
 
 
 def targets(priv: np.ndarray) -> dict[str, np.ndarray]:
@@ -315,6 +324,10 @@ def r2(pred: np.ndarray, y: np.ndarray) -> float:
 
 
 def probes(out: Path, d: dict[str, Path], tower: str = "tiny") -> dict:
+    """Fitted on the training demos (25 layouts per task), scored on the held-out demos (5 per task):
+    over all tasks, the gripper's xyz (it moves within an episode: what the tokens say of where things
+    are) and the named object's xy (where the instruction's object is: localization and binding of the
+    colour word); per task, the named object's identity among the objects of its kind."""
     from dustdata.sim.dustbench import TASKS
 
     path = out / "diagnose" / f"probes-{tower}.json"
@@ -324,21 +337,29 @@ def probes(out: Path, d: dict[str, Path], tower: str = "tiny") -> dict:
     result: dict = {"tower": tower, "grids": {}}
     for grid in GRIDS:
         tr, te = probe_table(d["robot-priv"], grid), probe_table(d["robot_heldout-priv"], grid)
-        rows = {}
+        x_tr, x_te = standardize(tr["x"], te["x"])
+        fits = {"ridge": lambda x, y, xt, ep: ridge(x, y, xt, ep), "mlp": lambda x, y, xt, ep: mlp(x, y, xt)}
+        rows: dict = {"train": len(x_tr), "test": len(x_te), "features": x_tr.shape[1]}
+        target_tr = np.concatenate([targets(tr["priv"][tr["task"] == t])["target"] for t in TASKS])
+        target_te = np.concatenate([targets(te["priv"][te["task"] == t])["target"] for t in TASKS])
+        order_tr = np.concatenate([np.flatnonzero(tr["task"] == t) for t in TASKS])
+        order_te = np.concatenate([np.flatnonzero(te["task"] == t) for t in TASKS])
+        for name, fn in fits.items():
+            ee = fn(x_tr, tr["state"][:, :3], x_te, tr["episode"])
+            rows[f"{name}_ee_r2"] = [round(r2(ee[:, [i]], te["state"][:, [i]]), 3) for i in range(3)]
+            tgt = fn(x_tr[order_tr], target_tr, x_te[order_te], tr["episode"][order_tr])
+            rows[f"{name}_target_r2"] = [round(r2(tgt[:, [i]], target_te[:, [i]]), 3) for i in range(2)]
+        per_task = {}
         for task in TASKS:
             a, b = tr["task"] == task, te["task"] == task
-            x_tr, x_te = standardize(tr["x"][a], te["x"][b])
-            y_tr, y_te = targets(tr["priv"][a]), targets(te["priv"][b])
-            row = {"train": int(a.sum()), "test": int(b.sum()), "features": x_tr.shape[1]}
-            for name, fn in (("ridge", lambda x, y: ridge(x_tr, y, x_te, tr["episode"][a])),
-                             ("mlp", lambda x, y: mlp(x_tr, y, x_te))):
-                for what in ("objects", "target"):
-                    row[f"{name}_{what}_r2"] = round(r2(fn(x_tr, y_tr[what]), y_te[what]), 3)
-                ident = fn(x_tr, y_tr["identity"])
-                row[f"{name}_identity_acc"] = round(float((ident.argmax(1) == y_te["identity"].argmax(1)).mean()), 3)
-            row["identity_chance"] = round(1 / y_te["identity"].shape[1], 3)
-            rows[task] = row
-            print(f"probe grid {grid} {task}: {row}", flush=True)
+            xa, xb = standardize(tr["x"][a], te["x"][b])
+            ya, yb = targets(tr["priv"][a])["identity"], targets(te["priv"][b])["identity"]
+            per_task[task] = {"chance": round(1 / yb.shape[1], 3)}
+            for name, fn in fits.items():
+                pred = fn(xa, ya, xb, tr["episode"][a])
+                per_task[task][name] = round(float((pred.argmax(1) == yb.argmax(1)).mean()), 3)
+        rows["identity"] = per_task
+        print(f"probe {tower} grid {grid}: {rows}", flush=True)
         result["grids"][str(grid)] = rows
     save(path, result)
     return result
@@ -442,19 +463,25 @@ def report(out: Path, args, seeds: list[int]) -> str:
                     lines.append(f"- {model}, seed {seed}: vision / privileged overall success = "
                                  f"{v['overall']['rate'] / p['overall']['rate']:.2f} (target >= 0.8)")
         lines.append("")
-    for tower_file in sorted(diag.glob("probes-*.json")):
-        pr = json.loads(tower_file.read_text())
-        lines += [f"## 3. What the frozen features hold (tower `{pr['tower']}`)", "",
-                  "Held-out R^2 (objects: every object's xy; target: the named object's xy) and accuracy of the named "
-                  "object's identity among the objects of its kind, from the side + wrist frame tokens and the "
-                  "instruction's sentence vector; fitted per task on the training demos, scored on the held-out demos.", "",
-                  "| grid | task | train / test samples | ridge objects | ridge target | ridge identity | MLP objects | "
-                  "MLP target | MLP identity | chance |", "|---|---|---|---|---|---|---|---|---|---|"]
-        for grid, rows in pr["grids"].items():
-            for t, r in rows.items():
-                lines.append(f"| {grid} | {t} | {r['train']} / {r['test']} | {r['ridge_objects_r2']:.2f} | "
-                             f"{r['ridge_target_r2']:.2f} | {r['ridge_identity_acc']:.2f} | {r['mlp_objects_r2']:.2f} | "
-                             f"{r['mlp_target_r2']:.2f} | {r['mlp_identity_acc']:.2f} | {r['identity_chance']:.2f} |")
+    probe_files = sorted(diag.glob("probes-*.json"))
+    if probe_files:
+        from dustdata.sim.dustbench import TASKS as ALL
+        lines += ["## 3. What the frozen features hold", "",
+                  "Probes from the side + wrist frame tokens (pooled to the grid) and the instruction's sentence vector, "
+                  "fitted on the 150 training demos and scored on the 30 held-out demos (other layouts): held-out R^2 "
+                  "of the gripper's x, y, z and of the named object's x, y (all tasks), and accuracy of the named "
+                  "object's identity among the objects of its kind (per task; push_zone always names block 0, so "
+                  "its identity is trivial). Ridge: dual form, lambda chosen on held-out training episodes; MLP: "
+                  "PCA 256 + one hidden layer of 256.", "",
+                  "| tower | grid | probe | gripper x | y | z | named object x | y | " + " | ".join(
+                      f"identity {t} (chance)" for t in ALL) + " |", "|" + "---|" * (8 + len(ALL))]
+        for f in probe_files:
+            pr = json.loads(f.read_text())
+            for grid, r in pr["grids"].items():
+                for name in ("ridge", "mlp"):
+                    ident = " | ".join(f"{r['identity'][t][name]:.2f} ({r['identity'][t]['chance']:.2f})" for t in ALL)
+                    lines.append(f"| {pr['tower']} | {grid} | {name} | " + " | ".join(f"{v:.2f}" for v in r[f"{name}_ee_r2"])
+                                 + " | " + " | ".join(f"{v:.2f}" for v in r[f"{name}_target_r2"]) + f" | {ident} |")
         lines.append("")
     changes = {v: json.loads(res.read_text())["settings"][0] for v in VARIANTS
                if (res := out / "eval" / run_dir(out, "dust", "vision", 0, v).name / "results.json").exists()}
