@@ -10,11 +10,13 @@ Layout of `cond` [..., N_c, D_c], D_c = D_v + D_t + n_sources, n_sources = len(c
              [D_v + D_t + i]              1 on tokens of source i (camera i, or the text: i = n_cams)
 
 The channel blocks are disjoint, so one Linear over D_c equals a separate projection per source plus a
-learned per-source bias. A `scene` layout (tokens, dim) replaces all of it: the condition is a
-per-sample `{key}.privileged.npy` of ground-truth scene tokens (e.g. DustBench's object poses and
-roles, dustdata/sim/dustbench/privileged.py), its last channel 1 on real tokens: no frames, no text. Padding tokens (a camera the sample lacks, text past its length or past
+learned per-source bias. Padding tokens (a camera the sample lacks, text past its length or past
 `max_text_tokens`) are all zero, with `cond_mask` False. The training loader and the policy at
 inference (frames embedded live, or read from `.emb.npy`) both call `build_condition`.
+
+A `scene` layout (tokens, dim) replaces all of it: the condition is a per-sample
+`{key}.privileged.npy` of ground-truth scene tokens (DustBench's object poses and roles,
+dustdata/sim/dustbench/privileged.py), its last channel 1 on real tokens: no frames, no text.
 """
 from __future__ import annotations
 

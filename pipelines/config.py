@@ -22,8 +22,8 @@ from pathlib import Path
 from dust_model import MODELS, PRESETS, DustConfig
 
 STAGES = ("pretrain", "finetune")
-ARCH_KEYS = ("width", "heads", "mmdit_layers", "dit_layers", "ff_mult", "hidden", "cond_layers", "cond_width", "future_tokens",
-             "num_embodiments", "lambda_wm", "lambda_align", "align_layer", "beta_s")
+ARCH_KEYS = ("width", "heads", "mmdit_layers", "dit_layers", "ff_mult", "hidden", "cond_layers", "cond_width",
+             "future_tokens", "num_embodiments", "lambda_wm", "lambda_align", "align_layer", "beta_s")
 
 
 class ConfigError(ValueError):

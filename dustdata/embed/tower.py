@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dustdata.embed import EmbedError
+from dustdata.embed import EmbedError, quiet_loading
 
 # torch loads in fit(), not with the CLI's parser (FitConfig gives its options)
 FIT_DIR = ".fit"
@@ -162,7 +162,8 @@ def _save(tower, out: Path, summary: dict) -> None:
     """The encoder as a Hugging Face checkpoint, written beside `out` and renamed into place."""
     tmp = out.with_name(f".{out.name}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    tower.save_pretrained(tmp, safe_serialization=True)
+    with quiet_loading():   # no "Writing model shards" bar
+        tower.save_pretrained(tmp, safe_serialization=True)
     size = tower.config.image_size
     (tmp / "preprocessor_config.json").write_text(json.dumps({
         "image_processor_type": "SiglipImageProcessor", "do_resize": True, "size": {"height": size, "width": size},
