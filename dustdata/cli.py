@@ -363,7 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
     tf.add_argument("--cameras", default=None, help="comma-separated cameras whose frames are used (default: all)")
     for f in fields(FitConfig):
         tf.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default,
-                        help=f"(default %(default)s)")
+                        help="(default %(default)s)")
     tf.set_defaults(fn=cmd_tower_fit)
 
     i = verbs.add_parser("inspect", help="summary table, contact sheet and trajectory plot",

@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from dustdata.embed import EmbedError
+from dustdata.embed.tower import FitConfig
 
 GRID = 16           # patches a side: what VisionEmbedder pools 2x2 to 64 tokens
 
