@@ -107,8 +107,9 @@ def fit(dataset, out, *, cameras: list[str] | None = None, cfg: FitConfig = FitC
                          f"(convert with --resize NxN)")
     torch.manual_seed(cfg.seed)
     model = MaskedAutoencoder(cfg, frames.shape[1])
-    decay = [p for n, p in model.named_parameters() if p.dim() >= 2 and "pos" not in n and "mask_token" not in n]
-    plain = [p for n, p in model.named_parameters() if not (p.dim() >= 2 and "pos" not in n and "mask_token" not in n)]
+    decay, plain = [], []
+    for n, p in model.named_parameters():   # no decay on biases, norms, positions and the mask token
+        (decay if p.dim() >= 2 and "pos" not in n and "mask_token" not in n else plain).append(p)
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": plain, "weight_decay": 0}],
                             lr=cfg.lr, betas=(0.9, 0.95))
     w = max(1, round(cfg.warmup * cfg.steps))
