@@ -8,14 +8,14 @@ import pytest
 
 os.environ.setdefault("DUSTDATA_QUIET", "1")
 
-REALDATA = Path(os.environ.get("DUST_REALDATA", Path(__file__).resolve().parents[2] / "shared" / "realdata"))
+# Real logs from other projects' recorders, kept in the repo (tests/data/README.md says whose).
+REALDATA = Path(os.environ.get("DUST_REALDATA", Path(__file__).resolve().parent / "data" / "realdata"))
 
 
 def pytest_sessionstart(session):
-    # Real logs from other projects' recorders sit beside the repo (../shared/realdata); say so once.
     if not REALDATA.is_dir():
         raise pytest.UsageError(f"{REALDATA}: real-data logs not found; the tests read the ones in "
-                                f"../shared/realdata beside the repository (or set DUST_REALDATA)")
+                                f"tests/data/realdata (or the folder DUST_REALDATA names)")
 
 
 @pytest.fixture

@@ -480,7 +480,10 @@ def bag_topics(mcap_path: Path) -> dict[str, tuple[str, int]]:
             for t in info["topics_with_message_count"]}
 
 
-@pytest.mark.skipif(not REAL_FILES, reason="no rosbag2 test bags in shared/realdata")
+def test_rosbag2_mcap_files_are_all_there():
+    assert len(REAL_FILES) == 10  # an empty list would skip the test below, not fail it
+
+
 @pytest.mark.parametrize("path", REAL_FILES, ids=lambda p: p.parent.name + "/" + p.name)
 def test_rosbag2_mcap_files_read_whole(path):
     expected = bag_topics(path)
@@ -506,7 +509,6 @@ def test_rosbag2_mcap_files_read_whole(path):
         assert log.notes == [] or all("ros2/rosbag2#2365" in n for n in log.notes)
 
 
-@pytest.mark.skipif(not (BAGS / "mcap__talker").exists(), reason="no rosbag2 test bags in shared/realdata")
 def test_rosbag2_values_decode():
     with McapLog(BAGS / "mcap__talker" / "talker.mcap") as log:
         assert [m.msg.data for m in log.messages(["/topic"])] == [f"Hello, world! {i}" for i in range(10)]

@@ -253,7 +253,7 @@ def test_message_that_does_not_match_its_type_is_refused_with_topic_and_time(tmp
             next(messages)
 
 
-# The real files other tools wrote (/work/shared/realdata/README.md).
+# The real files other tools wrote (tests/data/README.md).
 ROS1 = REALDATA / "rosbag1_rosbagjs"
 ROS2 = REALDATA / "rosbag2_test_bags"
 
