@@ -19,6 +19,8 @@ training budget (preset `small`, batch 32, lr 3e-4, --steps) and the same evalua
             object's xy and the named object's identity; per task, fitted on the training demos and
             scored on held-out demos (seeds 30000.., other layouts).
   openloop  held-out action MSE (normalized units, 4 Euler steps) of each trained policy.
+  budget    `dust` (--models) on both conditions for --budget-steps (the issue's 30 minutes of 2 cores),
+            keeping an EMA of the weights; each run evaluated with its raw and with its EMA weights.
 
 Resumable: every finished piece (a run, an evaluation, a probe table) is kept under OUT and skipped;
 `--report-only` rewrites DIAGNOSIS.md from what is there.
@@ -40,7 +42,7 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from pipelines.demo import CONFIGS, FULL, ROBOT, Source, prepare  # noqa: E402
 
-STAGES = ("harness", "ceiling", "probes", "openloop")   # and "horizon", "changes" (--variants)
+STAGES = ("harness", "ceiling", "probes", "openloop")   # and "horizon", "changes" (--variants), "budget"
 MODELS = ("dust", "groot_dit")
 CONDITIONS = ("vision", "privileged")
 GRIDS = (4, 8)
@@ -55,7 +57,10 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             # tokens meet there, as a VLM's fused tokens would have; `small` has none
             "fuse2": ("tiny", {"arch": {"cond_layers": 2, "cond_width": 128}}),
             # 100 demos per task instead of 25 (seeds 25..99 added): 4x the layouts to learn where the named object is
-            "demos100": ("tiny", {"demos": 100})}
+            "demos100": ("tiny", {"demos": 100}),
+            # stage `budget`: the issue's 30 minutes of 2 cores (~3500 steps on this machine, set by --budget-steps),
+            # with an EMA of the weights so the same run is evaluated with its raw and its EMA weights
+            "budget": ("tiny", {"ema": 0.999})}
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -215,16 +220,18 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
     return run
 
 
-def closed_loop(out: Path, run: Path, episodes: int, exec_horizon: int | None = None) -> dict:
-    """The run on the evaluation seeds; exec_horizon None is the evaluator's default (k // 2)."""
+def closed_loop(out: Path, run: Path, episodes: int, exec_horizon: int | None = None, weights: str = "auto") -> dict:
+    """The run on the evaluation seeds; exec_horizon None is the evaluator's default (k // 2); weights as
+    `dustdata eval --weights` (auto: the EMA when the run kept one)."""
     from dustdata.sim.dustbench import TASKS
     from pipelines.evaluate import evaluate
 
-    res = out / "eval" / run.name / ("" if exec_horizon is None else f"h{exec_horizon}") / "results.json"
+    res = (out / "eval" / run.name / ("" if exec_horizon is None else f"h{exec_horizon}")
+           / ("" if weights == "auto" else weights) / "results.json")
     if not res.exists():
-        print(f"\n== eval {run.name} exec horizon {exec_horizon or 'default'}", flush=True)
+        print(f"\n== eval {run.name} exec horizon {exec_horizon or 'default'} weights {weights}", flush=True)
         evaluate(run, tasks=list(TASKS), embodiment=ROBOT, episodes=episodes, seeds=(0,), workers=2, out=res.parent,
-                 exec_horizon=exec_horizon)
+                 exec_horizon=exec_horizon, weights=weights)
     return json.loads(res.read_text())["settings"][0]
 
 
@@ -512,6 +519,29 @@ def report(out: Path, args, seeds: list[int]) -> str:
                 lines.append(f"| {cond} | {h} | " + " | ".join(pct(row["categories"][c]) for c in CATEGORIES)
                              + f" | {pct(row['overall'])} | {row['act_calls']} |")
         lines.append("")
+    budget = {(m, c, w): (run, json.loads(res.read_text())["settings"][0]) for m in MODELS for c in CONDITIONS
+              for w in ("raw", "ema") if (res := out / "eval" / (run := run_dir(out, m, c, 0, "budget")).name / w
+                                          / "results.json").exists()}
+    if budget:
+        lines += [f"## 6. The 30-minute budget ({args.budget_steps} steps, seed 0)", "",
+                  f"The same recipe as section 2 trained for {args.budget_steps} steps (the issue's 30 minutes of these "
+                  "2 cores), cosine over the real step count, keeping an EMA of the weights (decay 0.999); one run "
+                  "each, evaluated with its raw and with its EMA weights.", "",
+                  "| model | condition | weights | " + " | ".join(TASKS) + " | " + " | ".join(CATEGORIES)
+                  + " | overall | train action loss (last 20%) | train wall (s) |",
+                  "|---|---|---|" + "---|" * (len(TASKS) + len(CATEGORIES) + 3)]
+        for (m, c, w), (run, row) in budget.items():
+            wall = (run / "wall_s.txt").read_text().strip() if (run / "wall_s.txt").exists() else ""
+            lines.append(f"| {m} | {c} | {w} | " + " | ".join(pct(row["tasks"][t]) for t in TASKS) + " | "
+                         + " | ".join(pct(row["categories"][x]) for x in CATEGORIES) + f" | {pct(row['overall'])} | "
+                         f"{train_loss(run):.4f} | {wall} |")
+        for m in MODELS:
+            for w in ("raw", "ema"):
+                v, p = budget.get((m, "vision", w)), budget.get((m, "privileged", w))
+                if v and p and p[1]["overall"]["rate"] > 0:
+                    lines.append(f"- {m}, {w} weights: vision / privileged overall success = "
+                                 f"{v[1]['overall']['rate'] / p[1]['overall']['rate']:.2f} (target >= 0.8)")
+        lines.append("")
     notes = REPO / "bench" / "diagnosis_notes.md"
     if notes.exists():
         lines += [notes.read_text().rstrip(), ""]
@@ -537,6 +567,8 @@ def main() -> int:
     p.add_argument("--towers", default="tiny", help="towers the probes read (tiny, mae)")
     p.add_argument("--variants", default="", help=f"stage `changes`: recipe changes to train and evaluate with "
                    f"`dust` on vision, each alone ({', '.join(v for v in VARIANTS if v != 'base')})")
+    p.add_argument("--budget-steps", type=int, default=3500,
+                   help="stage `budget`: the steps of 30 minutes of training on this machine (default %(default)s)")
     p.add_argument("--report-only", action="store_true")
     args = p.parse_args()
     seeds = list(range(args.seeds))
@@ -572,6 +604,13 @@ def main() -> int:
                 closed_loop(args.out, run, args.episodes)
                 open_loop(args.out, run, tower_data(args.out, d, VARIANTS[variant][0])["robot_heldout"])
                 report(args.out, args, seeds)
+        if "budget" in stages:   # privileged first: its ceiling says what the vision run can reach
+            for cond in ("privileged", "vision"):
+                for model in args.models.split(","):
+                    run = train(args.out, d, model, cond, 0, args.budget_steps, "budget")
+                    for weights in ("ema", "raw"):
+                        closed_loop(args.out, run, args.episodes, weights=weights)
+                        report(args.out, args, seeds)
     print(report(args.out, args, seeds))
     return 0
 

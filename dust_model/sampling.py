@@ -23,8 +23,13 @@ def _full(batch: dict, value: float) -> torch.Tensor:
 
 
 def _noise(batch: dict, shape: tuple, generator) -> torch.Tensor:
-    b = batch["cond"].shape[0]
-    return torch.randn((b, *shape), generator=generator, device=batch["cond"].device)
+    """Initial noise; `generator` a list draws each row from its own (a served batch of several clients)."""
+    b, dev = batch["cond"].shape[0], batch["cond"].device
+    if isinstance(generator, (list, tuple)):
+        if len(generator) != b:
+            raise ValueError(f"{len(generator)} generators for a batch of {b}")
+        return torch.cat([torch.randn((1, *shape), generator=g, device=dev) for g in generator])
+    return torch.randn((b, *shape), generator=generator, device=dev)
 
 
 @torch.no_grad()

@@ -17,6 +17,7 @@ from dustdata.episode import EpisodeError
 from dustdata.samples import DEFAULT_JPEG_QUALITY, MemberError
 from dustdata.shards.manifest import DatasetError
 from dustdata.shards.writer import DEFAULT_MAX_SHARD_BYTES, DEFAULT_MAX_SHARD_SAMPLES, DatasetWriter
+from dustdata.viz import RecordingError
 
 EPILOG = """\
 typical flow:
@@ -26,6 +27,7 @@ typical flow:
   dustdata embed data/demo --embedder siglip:DIR   # frozen frame embeddings (the world-model target)
   dustdata stats data/demo                         # exact normalization statistics -> stats.json
   dustdata inspect data/demo --png demo.png        # look at it
+  dustdata inspect data/demo --rerun demo.rrd --episodes 0-2   # or scrub episodes in rerun: rerun demo.rrd
 """
 
 CONFIG_EXAMPLE = """\
@@ -48,7 +50,7 @@ config (YAML):
 """
 
 USER_ERRORS = (DatasetError, EpisodeError, MemberError, ConvertError, EmbedError,
-               schemas.SchemaError)
+               schemas.SchemaError, RecordingError)
 
 
 def _bytes(text: str) -> int:
@@ -239,7 +241,7 @@ def cmd_tower_fit(args) -> int:
 def cmd_inspect(args) -> int:
     from dustdata.inspect import inspect
 
-    return inspect(args.dataset, png=args.png, as_json=args.json)
+    return inspect(args.dataset, png=args.png, as_json=args.json, rerun=args.rerun, episodes=args.episodes)
 
 
 def cmd_embodiments(args) -> int:
@@ -372,6 +374,12 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("dataset")
     i.add_argument("--png", default=None, help="write a contact sheet and a state/action plot to this PNG")
     i.add_argument("--json", action="store_true", help="print the summary as JSON")
+    i.add_argument("--rerun", default=None, metavar="OUT.rrd",
+                   help="write a rerun recording of episodes (frames, state/action per dim, instruction, sync "
+                        "skew) on their own timelines; open it with `rerun OUT.rrd`")
+    i.add_argument("--episodes", default=None, metavar="SEL",
+                   help="the episodes --rerun records: comma-separated indices, ranges A-B (inclusive), uids, "
+                        "or all (default: the first)")
     i.set_defaults(fn=cmd_inspect)
 
     e = verbs.add_parser("embodiments", help="list the registered embodiments, or show one spec")
@@ -380,13 +388,15 @@ def build_parser() -> argparse.ArgumentParser:
     # listed here for `dustdata --help`; `main` hands their argv to pipelines (see DELEGATED)
     for verb, text in (("train", "train DUST or a baseline from a TOML config (pretrain / finetune, torchrun)"),
                        ("eval", "closed-loop evaluation of a trained run on DustBench"),
+                       ("serve", "a trained run as an openpi-compatible websocket policy server"),
                        ("demo", "the whole toolkit on DustBench: record, convert, embed, train, eval, report")):
         verbs.add_parser(verb, help=f"{text}; see `dustdata {verb} --help`", add_help=False)
     return p
 
 
 # Verbs whose parsers live beside their code in `pipelines` (they import torch): argv goes through as is.
-DELEGATED = {"train": "pipelines.train", "eval": "pipelines.evaluate", "demo": "pipelines.demo"}
+DELEGATED = {"train": "pipelines.train", "eval": "pipelines.evaluate", "serve": "pipelines.serve",
+             "demo": "pipelines.demo"}
 
 
 def main(argv: list[str] | None = None) -> int:

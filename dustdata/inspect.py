@@ -2,7 +2,8 @@
 
 The summary reads manifest.json, episodes.parquet and the statistics (stats.json where the
 manifest records it, else computed from the `.npy` members). The PNG reads only the shards of
-the few episodes it shows, and of those only the members it draws.
+the few episodes it shows, and of those only the members it draws; so does the rerun recording
+(`--rerun OUT.rrd`, dustdata.viz.rerun_log).
 """
 from __future__ import annotations
 
@@ -332,11 +333,23 @@ def write_png(root: str | Path, path: str | Path) -> Path:
 
 # -- the verb -------------------------------------------------------------------------
 
-def inspect(root: str | Path, png: str | Path | None = None, as_json: bool = False) -> int:
-    """Print the summary (rich tables, or one JSON object with as_json); write the PNG if asked."""
+def inspect(root: str | Path, png: str | Path | None = None, as_json: bool = False, rerun: str | Path | None = None,
+            episodes: str | None = None) -> int:
+    """Print the summary (rich tables, or one JSON object with as_json); write the PNG and the rerun
+    recording of the `episodes` (see dustdata.viz.rerun_log.select_episodes) if asked."""
+    if episodes is not None and rerun is None:
+        raise DatasetError("--episodes picks the episodes of the rerun recording: pass --rerun OUT.rrd too")
+    if rerun is not None:
+        from dustdata.viz.rerun_log import check_target
+
+        check_target(rerun)   # before the work: a folder it cannot write is one line, at once
     summary = summarize(root)
     if png is not None:
         summary["png"] = str(write_png(root, png))
+    if rerun is not None:
+        from dustdata.viz.rerun_log import write_dataset
+
+        summary["rerun"] = write_dataset(root, rerun, episodes)
     if as_json:
         print(json.dumps(summary, indent=2))
         return 0
@@ -349,4 +362,9 @@ def inspect(root: str | Path, png: str | Path | None = None, as_json: bool = Fal
         console.print(renderable)
     if png is not None:
         console.print(f"wrote {summary['png']}", markup=False)
+    if rerun is not None:
+        shown = summary["rerun"]["episodes"]
+        console.print(f"wrote {summary['rerun']['path']} ({len(shown)} episode{'s' if len(shown) != 1 else ''}: "
+                      f"{', '.join(e['uid'] for e in shown[:5])}{', ...' if len(shown) > 5 else ''}); "
+                      f"open it with: rerun {summary['rerun']['path']}", markup=False, soft_wrap=True)
     return 0

@@ -104,17 +104,27 @@ def resolve(spec, expert_noise: float = DEFAULT_EXPERT_NOISE) -> tuple[object, d
                        "model": meta.get("model"), "stage": meta.get("stage")}
 
 
-def load_policy(spec, expert_noise: float = DEFAULT_EXPERT_NOISE):
+WEIGHTS = {"auto": None, "ema": True, "raw": False}   # which weights of a checkpoint: auto = EMA when kept
+
+
+def load_policy(spec, expert_noise: float = DEFAULT_EXPERT_NOISE, weights: str = "auto"):
     """A resolved spec (see resolve) -> an object with the Policy interface."""
     if not isinstance(spec, str):
         return spec
     if spec == "expert":
         return ExpertPolicy(expert_noise)
+    if spec.startswith(("ws://", "wss://")):   # a running `dustdata serve`
+        from pipelines.serve import RemotePolicy
+
+        try:
+            return RemotePolicy(spec)
+        except ConnectionError as exc:
+            raise EvalError(str(exc)) from None
     from pipelines import checkpoint
     from pipelines.policy import Policy, PolicyError
 
     try:
-        return Policy.load(spec)
+        return Policy.load(spec, ema=WEIGHTS[weights])
     except (checkpoint.CheckpointError, PolicyError) as exc:
         raise EvalError(str(exc)) from None
 
@@ -151,6 +161,7 @@ class Job:
     episode: int
     seed: int
     video: str | None   # write the side camera of this rollout here (MP4)
+    rerun: bool = False  # return its trace for the rerun recording (dustdata.viz.rerun_log.RolloutTrace)
 
 
 class Rollouts:
@@ -196,9 +207,16 @@ class Rollouts:
         return None
 
     def run(self, job: Job) -> dict:
-        sees = bool(self.policy.cameras)
-        env, obs = self.start(job.task, job.seed, render=sees or job.video is not None)
+        sees, shown = bool(self.policy.cameras), job.video is not None or job.rerun
+        env, obs = self.start(job.task, job.seed, render=sees or shown)
         frames = [obs["images"]["side"]] if job.video else []
+        trace = None
+        if job.rerun:   # every camera, state, executed action and planned chunk, for the parent to record
+            from dustdata.viz.rerun_log import RolloutTrace
+
+            trace = RolloutTrace(f"{job.setting.mode}-q{job.setting.q}_{job.task}_{job.seed}", job.task, job.seed,
+                                 job.setting.name)
+            trace.observe(obs)
         steps, latencies, nfe, done, info = 0, [], 0, False, {"success": False}
         while not done:
             t0 = time.perf_counter()
@@ -208,19 +226,27 @@ class Rollouts:
             if chunk.ndim != 2 or len(chunk) < self.h:
                 raise EvalError(f"{job.task} seed {job.seed}: the policy returned actions of shape "
                                 f"{tuple(chunk.shape)}, expected [{self.policy.chunk}, d_a]")
+            if trace is not None:
+                trace.plan(chunk)
             for i, action in enumerate(chunk[:self.h]):
-                # frames are rendered only where someone looks: at the next plan, or for the video
-                obs, done, info = env.step(action, render=job.video is not None or (sees and i == self.h - 1))
+                # frames are rendered only where someone looks: at the next plan, or for the video / recording
+                obs, done, info = env.step(action, render=shown or (sees and i == self.h - 1))
                 steps += 1
                 if job.video:
                     frames.append(obs["images"]["side"])
+                if trace is not None:
+                    trace.act(action)
+                    trace.observe(obs)
                 if done:
                     break
         if job.video:
             write_video(Path(job.video), frames)
-        return {"setting": job.setting.name, "task": job.task, "seed_set": job.seed_set, "episode": job.episode,
-                "seed": job.seed, "success": bool(info["success"]), "steps": steps, "act_calls": len(latencies),
-                "nfe": nfe, "latency_ms": latencies}
+        record = {"setting": job.setting.name, "task": job.task, "seed_set": job.seed_set, "episode": job.episode,
+                  "seed": job.seed, "success": bool(info["success"]), "steps": steps, "act_calls": len(latencies),
+                  "nfe": nfe, "latency_ms": latencies}
+        if trace is not None:
+            record["rerun"] = trace.result(info["success"])
+        return record
 
 
 def write_video(path: Path, frames: list[np.ndarray]) -> None:
@@ -242,11 +268,11 @@ def write_video(path: Path, frames: list[np.ndarray]) -> None:
 _WORKER: Rollouts | None = None
 
 
-def _init_worker(spec, expert_noise: float, threads: int, args: tuple) -> None:
+def _init_worker(spec, expert_noise: float, weights: str, threads: int, args: tuple) -> None:
     global _WORKER
     os.environ["LP_NUM_THREADS"] = "1"               # before mujoco loads: W software renderers share the cores
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))
-    _WORKER = Rollouts(load_policy(spec, expert_noise), *args)
+    _WORKER = Rollouts(load_policy(spec, expert_noise, weights), *args)
 
 
 def _run_in_worker(job: Job) -> dict:
@@ -311,18 +337,45 @@ def summarize(setting: Setting, records: list[dict], latencies: list[float], tas
 
 def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes: int = 10, seeds=(0,), n_a: int = 4,
              qs=(1,), zero_vision: bool = False, exec_horizon: int | None = None, workers: int = 1, out=None,
-             video: int = 0, image_size: int = 96, expert_noise: float = DEFAULT_EXPERT_NOISE) -> dict:
-    """Evaluate a policy (see resolve) on DustBench; write results.json/.md/.png (and videos) to `out`."""
+             video: int = 0, image_size: int = 96, expert_noise: float = DEFAULT_EXPERT_NOISE,
+             weights: str = "auto", server: str | None = None, rerun=None, rerun_episodes: int = 4) -> dict:
+    """Evaluate a policy (see resolve) on DustBench; write results.json/.md/.png (and videos) to `out`, and
+    with `rerun` (a .rrd path) a rerun recording of the first `rerun_episodes` rollouts."""
     from dustdata.progress import progress
     from dustdata.sim.dustbench import TASKS
 
     tasks = list(dict.fromkeys(TASKS if tasks is None else tasks))
     seeds, qs = list(dict.fromkeys(seeds)), list(dict.fromkeys(qs))
+    if weights not in WEIGHTS:
+        raise EvalError(f"weights must be one of {', '.join(WEIGHTS)}, got {weights!r}")
     spec, ident = resolve(policy_spec, expert_noise)
-    policy = load_policy(spec, expert_noise)
+    if server is not None:   # act through a running `dustdata serve` of this same checkpoint
+        if not isinstance(spec, str) or spec == "expert":
+            raise EvalError("--server evaluates a training run through its server: pass the run as well")
+        if not server.startswith(("ws://", "wss://")):
+            raise EvalError(f"--server {server!r}: expected ws://HOST:PORT")
+        spec, ident["server"] = server, server
+    policy = load_policy(spec, expert_noise, weights)
+    if server is not None:
+        served = policy.metadata.get("checkpoint")
+        if served != Path(ident["checkpoint"]).name or policy.metadata.get("step") != ident["step"]:
+            raise EvalError(f"{server} serves {policy.metadata.get('run')} ({served}), not {ident['checkpoint']}")
+        ident["weights"] = policy.metadata.get("weights")
+    elif isinstance(spec, str) and spec != "expert":
+        ident["weights"] = "ema" if getattr(policy, "ema", False) else "raw"
     embodiment, h = _check(tasks, embodiment, policy, exec_horizon, episodes, seeds, n_a, qs, workers, image_size)
     out = Path(out) if out is not None else default_out(policy_spec)
     (out / "videos" if video else out).mkdir(parents=True, exist_ok=True)
+    if rerun is not None:   # refused before the rollouts, not after them
+        from dustdata.viz import RecordingError
+        from dustdata.viz.rerun_log import check_target
+
+        if rerun_episodes < 1:
+            raise EvalError(f"rerun episodes must be >= 1, got {rerun_episodes}")
+        try:
+            check_target(rerun)
+        except RecordingError as exc:
+            raise EvalError(str(exc)) from None
 
     main = Rollouts(policy, embodiment, image_size, n_a, h)
     settings = [Setting("joint", q) for q in qs] + ([Setting("zero_vision", 1)] if zero_vision else [])
@@ -335,6 +388,8 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
             for s in settings if s not in skipped for ss in seeds for e in range(episodes) for t in tasks]
     jobs[:video] = [replace(j, video=str(out / "videos" / f"{j.setting.mode}-q{j.setting.q}_{j.task}_{j.seed}.mp4"))
                     for j in jobs[:video]]
+    if rerun is not None:   # the recorded jobs return their traces (from any worker); this process writes them
+        jobs[:rerun_episodes] = [replace(j, rerun=True) for j in jobs[:rerun_episodes]]
 
     results = []
     with progress(f"evaluating on {embodiment}", total=len(jobs), unit="episodes") as bar:
@@ -346,7 +401,7 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
             import multiprocessing
 
             threads = max(1, (os.cpu_count() or 1) // workers)
-            initargs = (spec, expert_noise, threads, (embodiment, image_size, n_a, h))
+            initargs = (spec, expert_noise, weights, threads, (embodiment, image_size, n_a, h))
             # spawned, not forked: each worker makes its own GL context and loads the policy once
             with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                      initializer=_init_worker, initargs=initargs) as pool:
@@ -355,6 +410,7 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
                     bar.advance()
     rank = {(j.setting.name, j.task, j.seed_set, j.episode): i for i, j in enumerate(jobs)}
     results.sort(key=lambda r: rank[(r["setting"], r["task"], r["seed_set"], r["episode"])])
+    traces = [r.pop("rerun") for r in results if "rerun" in r]   # in episode order, whatever the workers
 
     rows = []
     for s in settings:
@@ -369,6 +425,12 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
                          "seeds": seeds, "n_a": n_a, "qs": qs, "zero_vision": zero_vision, "chunk": policy.chunk,
                          "exec_horizon": h, "image_size": image_size, "workers": workers, "video": video},
               "policy": ident, "settings": rows}
+    if rerun is not None:
+        from dustdata.sim.dustbench import RATE_HZ
+        from dustdata.viz.rerun_log import write_rollouts
+
+        report["rerun"] = write_rollouts(rerun, traces, embodiment=embodiment, rate_hz=RATE_HZ,
+                                         policy=str(ident["spec"]))
     write_outputs(out, report)
     return report
 
@@ -479,7 +541,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="default: RUN_DIR/eval (for a checkpoint folder: its run's "
                    "eval/ckpt-XXXXXXX), or ./eval-expert")
     p.add_argument("--video", type=int, default=0, metavar="N", help="MP4 (side camera) of the first N rollouts")
+    p.add_argument("--rerun", default=None, metavar="OUT.rrd",
+                   help="a rerun recording of the first --rerun-episodes rollouts: every camera, state and executed "
+                        "action per dim, the chunk planned at each re-plan, success; open it with `rerun OUT.rrd`")
+    p.add_argument("--rerun-episodes", type=int, default=4, metavar="N",
+                   help="rollouts --rerun records (default %(default)s)")
     p.add_argument("--image-size", type=int, default=96, help="camera images are N x N (default %(default)s)")
+    p.add_argument("--server", default=None, metavar="ws://HOST:PORT",
+                   help="act through a running `dustdata serve` of RUN instead of in-process (its latency column "
+                   "is then the round trip)")
+    p.add_argument("--weights", choices=list(WEIGHTS), default="auto",
+                   help="a run's weights: its EMA (when it kept one: auto, the default), ema, or raw")
     p.add_argument("--expert-noise", type=float, default=DEFAULT_EXPERT_NOISE,
                    help="action noise of `expert`, m (default %(default)s)")
     return p
@@ -494,9 +566,13 @@ def main(argv: list[str]) -> int:
         report = evaluate(args.run, tasks=tasks, embodiment=args.embodiment, episodes=args.episodes,
                           seeds=args.seeds, n_a=args.n_a, qs=args.q, zero_vision=args.zero_vision,
                           exec_horizon=args.exec_horizon, workers=args.workers, out=args.out, video=args.video,
-                          image_size=args.image_size, expert_noise=args.expert_noise)
+                          image_size=args.image_size, expert_noise=args.expert_noise, weights=args.weights,
+                          server=args.server, rerun=args.rerun, rerun_episodes=args.rerun_episodes)
     except EvalError as exc:
         print(f"dustdata eval: error: {exc}", file=sys.stderr)
         return 2
     print(markdown(report), end="")
+    if "rerun" in report:
+        print(f"wrote {report['rerun']['path']} ({len(report['rerun']['episodes'])} rollouts); "
+              f"open it with: rerun {report['rerun']['path']}")
     return 0

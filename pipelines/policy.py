@@ -38,6 +38,7 @@ class Policy:
         self.info = {n: e for n, e in meta["embodiments"].items() if e["action_dim"] > 0}
         self.generator = torch.Generator(self.device).manual_seed(0)
         self.last_nfe = 0
+        self.ema = False   # whether the weights are the run's EMA (set by load)
 
     @classmethod
     def load(cls, run: str | Path, vision: str | None = None, device: str = "cpu", ema: bool | None = None) -> "Policy":
@@ -47,7 +48,10 @@ class Policy:
         meta = checkpoint.load_meta(ckpt)
         model = build(meta["model"], DustConfig.from_dict(meta["model_config"]))
         has_ema = (ckpt / "ema.safetensors").is_file()
-        model.load_state_dict(checkpoint.load_weights(ckpt, ema=has_ema if ema is None else ema))
+        if ema and not has_ema:
+            raise PolicyError(f"{ckpt}: no EMA weights in this checkpoint (the run was trained with ema = 0)")
+        use_ema = has_ema if ema is None else ema
+        model.load_state_dict(checkpoint.load_weights(ckpt, ema=use_ema))
         want = meta["embedder"]
         if vision is None:
             if want.get("backend") == "tiny":
@@ -64,7 +68,9 @@ class Policy:
         text = load_text(device)
         if text.weights_sha256 != want["text"]["weights_sha256"]:
             raise PolicyError("the MiniLM text model differs from the one the run's instructions were embedded with")
-        return cls(model.to(device), dict(meta, checkpoint=str(ckpt)), tower, text, device)
+        policy = cls(model.to(device), dict(meta, checkpoint=str(ckpt)), tower, text, device)
+        policy.ema = bool(use_ema)
+        return policy
 
     @property
     def embodiments(self) -> list[str]:
@@ -102,28 +108,38 @@ class Policy:
         text = self.text.embed([instruction])
         return build_condition(frames, text["tokens"][0].astype(np.float32), text["mask"][0], self.layout)
 
-    @torch.no_grad()
-    def act(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, *, embodiment: str | None = None,
-            steps: int = 4, q: int = 1, mode: str = "joint", scene: np.ndarray | None = None) -> np.ndarray:
+    def prepare(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, *,
+                embodiment: str | None = None, scene: np.ndarray | None = None) -> dict:
+        """One observation as the model's inputs (numpy, unbatched): what act_batch stacks."""
         name = embodiment or self.embodiments[0]
         if name not in self.info:
             raise PolicyError(f"the policy cannot act for {name!r}; it was trained for {', '.join(self.embodiments)}")
-        info, cfg = self.info[name], self.cfg
         cond, cond_mask = self.condition(images, instruction, scene)
         state_n, _ = self.normalizer.normalize(name, np.asarray(state, np.float32))
-        d_s = len(state_n)
-        dev = self.device
-        batch = {
-            "cond": torch.from_numpy(cond)[None].to(dev), "cond_mask": torch.from_numpy(cond_mask)[None].to(dev),
-            "state": torch.zeros(1, cfg.state_dim, device=dev), "state_mask": torch.zeros(1, cfg.state_dim, dtype=torch.bool, device=dev),
-            "action": torch.zeros(1, cfg.chunk, cfg.action_dim, device=dev),
-            "action_mask": torch.zeros(1, cfg.chunk, cfg.action_dim, dtype=torch.bool, device=dev),
-            "future": torch.zeros(1, cfg.vision_tokens, cfg.vision_dim, device=dev),
-            "future_mask": torch.zeros(1, dtype=torch.bool, device=dev),
-            "embodiment": torch.tensor([info["id"]], device=dev),
-        }
-        batch["state"][0, :d_s] = torch.from_numpy(state_n)
-        batch["state_mask"][0, :d_s] = True
-        out = self.model.sample(batch, steps=steps, q=q, mode=mode, generator=self.generator)
+        padded, mask = np.zeros(self.cfg.state_dim, np.float32), np.zeros(self.cfg.state_dim, bool)
+        padded[:len(state_n)], mask[:len(state_n)] = state_n, True
+        return {"embodiment": name, "cond": cond, "cond_mask": cond_mask, "state": padded, "state_mask": mask}
+
+    @torch.no_grad()
+    def act_batch(self, rows: list[dict], generators: list[torch.Generator] | None = None, *, steps: int = 4,
+                  q: int = 1, mode: str = "joint") -> list[np.ndarray]:
+        """Prepared observations (see prepare) in one forward pass; each row's noise from its own generator
+        (default: the policy's), so a row's actions do not depend on what it is batched with."""
+        cfg, dev, b = self.cfg, self.device, len(rows)
+        stack = {key: torch.from_numpy(np.stack([r[key] for r in rows])).to(dev)
+                 for key in ("cond", "cond_mask", "state", "state_mask")}
+        batch = {**stack,
+                 "action": torch.zeros(b, cfg.chunk, cfg.action_dim, device=dev),
+                 "action_mask": torch.zeros(b, cfg.chunk, cfg.action_dim, dtype=torch.bool, device=dev),
+                 "future": torch.zeros(b, cfg.vision_tokens, cfg.vision_dim, device=dev),
+                 "future_mask": torch.zeros(b, dtype=torch.bool, device=dev),
+                 "embodiment": torch.tensor([self.info[r["embodiment"]]["id"] for r in rows], device=dev)}
+        out = self.model.sample(batch, steps=steps, q=q, mode=mode, generator=generators or [self.generator] * b)
         self.last_nfe = out["nfe"]
-        return self.normalizer.denormalize_action(name, out["action"][0].float().cpu().numpy())
+        actions = out["action"].float().cpu().numpy()
+        return [self.normalizer.denormalize_action(r["embodiment"], a) for r, a in zip(rows, actions)]
+
+    def act(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, *, embodiment: str | None = None,
+            steps: int = 4, q: int = 1, mode: str = "joint", scene: np.ndarray | None = None) -> np.ndarray:
+        row = self.prepare(images, state, instruction, embodiment=embodiment, scene=scene)
+        return self.act_batch([row], steps=steps, q=q, mode=mode)[0]
