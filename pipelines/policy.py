@@ -94,31 +94,60 @@ class Policy:
 
     def condition(self, images: dict[str, np.ndarray], instruction: str, scene: np.ndarray | None = None
                   ) -> tuple[np.ndarray, np.ndarray]:
+        return self.conditions([(images, instruction, scene)])[0]
+
+    def conditions(self, observations: list[tuple]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(images, instruction, scene) each -> (cond, cond_mask); the frames of a camera go through the tower
+        together (one forward pass per camera and frame size, however many observations)."""
         if self.privileged:
-            if scene is None or np.shape(scene) != self.layout.scene:
-                raise PolicyError(f"this policy is conditioned on privileged scene tokens: pass scene= of shape "
-                                  f"{list(self.layout.scene)}, got {None if scene is None else list(np.shape(scene))}")
-            return scene_condition(scene)
-        frames = {}
+            out = []
+            for _, _, scene in observations:
+                if scene is None or np.shape(scene) != self.layout.scene:
+                    raise PolicyError(f"this policy is conditioned on privileged scene tokens: pass scene= of shape "
+                                      f"{list(self.layout.scene)}, got {None if scene is None else list(np.shape(scene))}")
+                out.append(scene_condition(scene))
+            return out
+        for images, _, _ in observations:
+            if not any(cam in images for cam in self.layout.cameras):
+                raise PolicyError(f"no image for any of the policy's cameras {self.cameras} (got {sorted(images)})")
+        frames = [{} for _ in observations]
         for cam in self.layout.cameras:
-            if cam in images:
-                frames[cam] = self.tower.pooled(np.asarray(images[cam], np.uint8)[None])[0].astype(np.float32)
-        if not frames:
-            raise PolicyError(f"no image for any of the policy's cameras {self.cameras} (got {sorted(images)})")
-        text = self.text.embed([instruction])
-        return build_condition(frames, text["tokens"][0].astype(np.float32), text["mask"][0], self.layout)
+            by_shape: dict[tuple, list[int]] = {}
+            for i, (images, _, _) in enumerate(observations):
+                if cam in images:
+                    by_shape.setdefault(np.shape(images[cam]), []).append(i)
+            for idx in by_shape.values():
+                stack = np.stack([np.asarray(observations[i][0][cam], np.uint8) for i in idx])
+                for i, tokens in zip(idx, self.tower.pooled(stack)):
+                    frames[i][cam] = tokens.astype(np.float32)
+        out = []
+        for f, (_, instruction, _) in zip(frames, observations):
+            text = self.text.embed([instruction])
+            out.append(build_condition(f, text["tokens"][0].astype(np.float32), text["mask"][0], self.layout))
+        return out
 
     def prepare(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, *,
                 embodiment: str | None = None, scene: np.ndarray | None = None) -> dict:
         """One observation as the model's inputs (numpy, unbatched): what act_batch stacks."""
-        name = embodiment or self.embodiments[0]
-        if name not in self.info:
-            raise PolicyError(f"the policy cannot act for {name!r}; it was trained for {', '.join(self.embodiments)}")
-        cond, cond_mask = self.condition(images, instruction, scene)
-        state_n, _ = self.normalizer.normalize(name, np.asarray(state, np.float32))
-        padded, mask = np.zeros(self.cfg.state_dim, np.float32), np.zeros(self.cfg.state_dim, bool)
-        padded[:len(state_n)], mask[:len(state_n)] = state_n, True
-        return {"embodiment": name, "cond": cond, "cond_mask": cond_mask, "state": padded, "state_mask": mask}
+        return self.prepare_batch([{"images": images, "state": state, "instruction": instruction,
+                                    "embodiment": embodiment, "scene": scene}])[0]
+
+    def prepare_batch(self, observations: list[dict]) -> list[dict]:
+        """Observations {images, state, instruction, embodiment, scene} -> act_batch's rows."""
+        names = []
+        for o in observations:
+            name = o.get("embodiment") or self.embodiments[0]
+            if name not in self.info:
+                raise PolicyError(f"the policy cannot act for {name!r}; it was trained for {', '.join(self.embodiments)}")
+            names.append(name)
+        conds = self.conditions([(o.get("images") or {}, o.get("instruction", ""), o.get("scene")) for o in observations])
+        rows = []
+        for name, o, (cond, cond_mask) in zip(names, observations, conds):
+            state_n, _ = self.normalizer.normalize(name, np.asarray(o["state"], np.float32))
+            padded, mask = np.zeros(self.cfg.state_dim, np.float32), np.zeros(self.cfg.state_dim, bool)
+            padded[:len(state_n)], mask[:len(state_n)] = state_n, True
+            rows.append({"embodiment": name, "cond": cond, "cond_mask": cond_mask, "state": padded, "state_mask": mask})
+        return rows
 
     @torch.no_grad()
     def act_batch(self, rows: list[dict], generators: list[torch.Generator] | None = None, *, steps: int = 4,

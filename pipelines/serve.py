@@ -241,14 +241,16 @@ class Served:
     def infer(self, requests: list[Request]) -> list:
         """One forward pass over the requests that are still wanted; a result or an exception each."""
         results, rows, idx = [None] * len(requests), [], []
-        for i, r in enumerate(requests):
-            o = r.obs
-            try:
-                rows.append(self.policy.prepare(o["images"], o["state"], o["prompt"], embodiment=o["embodiment"],
-                                                scene=o["scene"]))
-                idx.append(i)
-            except ValueError as exc:
-                results[i] = RequestError(str(exc))
+        obs = [{**r.obs, "instruction": r.obs["prompt"]} for r in requests]
+        try:   # every camera's frames of the batch through the tower at once
+            rows, idx = self.policy.prepare_batch(obs), list(range(len(requests)))
+        except ValueError:   # then one by one, so that one bad request fails alone
+            for i, o in enumerate(obs):
+                try:
+                    rows.append(self.policy.prepare_batch([o])[0])
+                    idx.append(i)
+                except ValueError as exc:
+                    results[i] = RequestError(str(exc))
         if rows:
             try:
                 actions = self.policy.act_batch(rows, [requests[i].generator for i in idx], steps=self.n_a, q=self.q)
