@@ -60,7 +60,10 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "demos100": ("tiny", {"demos": 100}),
             # stage `budget`: the 30 minutes of 2 cores (~3500 steps on this machine, set by --budget-steps),
             # with an EMA of the weights so the same run is evaluated with its raw and its EMA weights
-            "budget": ("tiny", {"ema": 0.999})}
+            "budget": ("tiny", {"ema": 0.999}),
+            # chunks relative to the state they start from (a TCP target as an offset from the TCP): what the
+            # wrist camera shows directly, instead of an absolute position to read off the side camera
+            "relative": ("tiny", {"action_frame": "relative"})}
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -154,7 +157,7 @@ class ReplayPolicy:
         t = min(self.env.t, len(ep["chunks"]) - 1)
         self.gap = max(self.gap, float(np.max(np.abs(np.asarray(state) - ep["states"][t]))))
         _, chunk = self.normalizer.normalize(embodiment, ep["states"][t], ep["chunks"][t])
-        return self.normalizer.denormalize_action(embodiment, chunk)
+        return self.normalizer.denormalize_action(embodiment, chunk, state)
 
 
 def harness(out: Path, d: dict[str, Path], episodes: int) -> dict:
@@ -210,6 +213,9 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
             extra = change.pop("demos") - FULL.robot_episodes
             more = prepare(out, FULL, {"robot_more": Source("mcap", ROBOT, extra, FULL.robot_episodes)})["robot_more"]
             path.append(str(privileged(more, out / "data" / "robot_more-priv") if condition == "privileged" else more))
+        if change.get("action_frame") == "relative":   # datasets prepared before stats.json had the relative frame
+            for root in path:
+                ensure_relative_stats(Path(root))
         cfg = load(base={**base, "out": str(run), "model": model, "init_from": "", "steps": steps, "seed": seed,
                          "data": [{"path": path}], "log_every": 100,
                          "condition": "privileged" if condition == "privileged" else "embedded", **change})
@@ -218,6 +224,13 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
         Trainer(cfg, resume=True).fit()
         (run / "wall_s.txt").write_text(f"{time.time() - t0:.0f}\n")
     return run
+
+
+def ensure_relative_stats(root: Path) -> None:
+    from dustdata import stats
+
+    if not all("action_relative" in e for e in json.loads((root / "stats.json").read_text())["embodiments"].values()):
+        stats.write(root, stats.compute(root))
 
 
 def closed_loop(out: Path, run: Path, episodes: int, exec_horizon: int | None = None, weights: str = "auto") -> dict:
@@ -388,6 +401,8 @@ def open_loop(out: Path, run: Path, held_out: Path, batches: int = 30) -> float:
     if path.exists():
         return json.loads(path.read_text())["mse"]
     cfg = TrainConfig(**{k: v for k, v in json.loads((run / "run.json").read_text())["config"].items()})
+    if cfg.action_frame == "relative":
+        ensure_relative_stats(held_out)
     spec = mixture_spec(cfg, [{"path": str(held_out)}])
     model = Policy.load(run).model
     g = torch.Generator().manual_seed(0)

@@ -206,14 +206,43 @@ def cmd_merge(args) -> int:
     return 0
 
 
+def cmd_embed_condition(args) -> int:
+    from dustdata.embed.vlm import embed_condition
+
+    if not args.out:
+        raise EmbedError(f"--condition {args.condition}: writes a new dataset; pass -o OUT")
+    if getattr(args, "part", None) is not None or getattr(args, "finish", False):
+        raise EmbedError("--condition runs as one process; --part/--finish split the frame embedding only")
+    if not args.condition.startswith("vlm:"):
+        raise EmbedError(f"--condition {args.condition!r}: expected vlm:DIR (a local vision-language model folder)")
+    cameras = [c for c in args.cameras.split(",") if c] if args.cameras else None
+    m = embed_condition(args.dataset, args.out, args.condition, layer=args.layer, cameras=cameras,
+                        trust_remote_code=args.trust_remote_code, batch_size=args.batch_size, device=args.device,
+                        frames={"embedder": args.embedder, "batch_size": args.batch_size, "device": args.device,
+                                "workers": args.workers})
+    c = m["condition"]
+    print(f"{args.out}: {m['totals']['samples']} samples conditioned on {c['architecture']} layer {c['layer']}/"
+          f"{c['layers']} over {','.join(c['cameras'])} + the instruction (up to {c['tokens']} tokens x {c['dim']}, "
+          f"{{key}}.cond.npy)")
+    return 0
+
+
 def cmd_embed(args) -> int:
+    if getattr(args, "condition", None):
+        return cmd_embed_condition(args)
+    from dustdata.embed import parts
     from dustdata.embed.run import embed
     from dustdata.shards.manifest import load_manifest
 
     before = load_manifest(args.dataset)
     cameras = [c for c in args.cameras.split(",") if c] if args.cameras else None
-    m = embed(args.dataset, args.out, embedder=args.embedder, cameras=cameras, batch_size=args.batch_size,
-              device=args.device, workers=args.workers, force=args.force)
+    if args.part is not None or args.finish or parts.torchrun_env() is not None:
+        m = parts.cli(args, cameras)  # None: this process ran a part (and said so)
+        if m is None:
+            return 0
+    else:
+        m = embed(args.dataset, args.out, embedder=args.embedder, cameras=cameras, batch_size=args.batch_size,
+                  device=args.device, workers=args.workers, force=args.force)
     e, where = m["embedder"], args.out or args.dataset
     if m == before:
         print(f"{args.dataset}: already embedded with {e['name']} (cameras {','.join(e['cameras'])}); nothing to do")
@@ -354,6 +383,20 @@ def build_parser() -> argparse.ArgumentParser:
     em.add_argument("--device", default="cpu", help="cpu or cuda (default %(default)s)")
     em.add_argument("--workers", type=int, default=1, help="threads decoding JPEGs ahead of the encoder")
     em.add_argument("--force", action="store_true", help="replace embeddings made by another embedder")
+    em.add_argument("--part", default=None, metavar="I/N",
+                    help="embed only part I of N (0-based, as convert's --part: the shards whose index is I mod N) "
+                         "into -o OUT, for array jobs on a shared folder; the manifest is left to --finish")
+    em.add_argument("--finish", action="store_true",
+                    help="after every --part I/N is done (same other options): check them, write the instruction "
+                         "table and the manifest; the result is byte-identical to one process's embed. Under "
+                         "torchrun neither is needed: rank r does part r/WORLD_SIZE and rank 0 finishes")
+    em.add_argument("--condition", default=None, metavar="vlm:DIR",
+                    help="instead: write {key}.cond.npy, a frozen local VLM's token states of one LLM layer over the "
+                         "frames and the instruction (the `vlm` condition), into -o OUT; frame-embeds first if needed")
+    em.add_argument("--layer", type=int, default=None,
+                    help="with --condition: the LLM layer (1..N, negative from the end; default N // 2)")
+    em.add_argument("--trust-remote-code", action="store_true",
+                    help="with --condition: run the model code shipped in the VLM folder (auto_map)")
     em.set_defaults(fn=cmd_embed)
 
     t = verbs.add_parser("tower", help="fit a frozen vision tower on a dataset's frames (no download needed)")

@@ -66,3 +66,21 @@ class Embodiment:
     def norm_modes(self, which: str) -> list[str]:
         """The normalization mode of every dimension of 'state' or 'action'."""
         return [f["norm"] for f in self.spec[which] or [] for _ in range(f["dim"])]
+
+    def relative_index(self) -> list[int]:
+        """For each action dim, the state dim it is relative to in the `relative` action frame, or -1.
+
+        An absolute, non-binary action field pairs with the state field of the same name, kind and dim
+        (a TCP target with the TCP, a joint target with the joint); binary commands (a gripper) and
+        fields without such a state stay absolute."""
+        starts, at = {}, 0
+        for f in self.spec["state"]:
+            starts[(f["name"], f["dim"], f.get("kind"))] = at
+            at += f["dim"]
+        out = []
+        for f in self.spec["action"] or []:
+            base = starts.get((f["name"], f["dim"], f.get("kind")))
+            pairs = base is not None and f.get("kind") == "absolute" and f["norm"] != "binary"
+            out += [base + i if pairs else -1 for i in range(f["dim"])]
+        return out
+

@@ -3,6 +3,9 @@
 Reads only the `.npy` members (never decodes an image). Quantiles are computed over all values
 at once, so they stay exact for merged datasets instead of being averaged across parts. The
 action statistics are over a_t, the first row of each chunk A_t, so each action counts once.
+`action_relative` is over every real row of every chunk in the relative frame (a_{t+i} - s_t for the
+action dims paired with a state dim, see Embodiment.relative_index; the others as they are): what a
+run with `action_frame = "relative"` normalizes by.
 """
 from __future__ import annotations
 
@@ -16,7 +19,7 @@ from dustdata.shards.files import json_bytes, sha256_file, write_atomic
 from dustdata.shards.manifest import STATS, DatasetError, load_manifest, read_episodes, write_manifest
 from dustdata.shards.tarscan import scan
 
-WANT = ("state.npy", "action.npy")
+WANT = ("state.npy", "action.npy", "action_mask.npy")
 
 QUANTILES = {"q01": 0.01, "q99": 0.99}
 
@@ -35,18 +38,27 @@ def compute(root: str | Path, on_shard=None) -> dict:
     root = Path(root)
     manifest = load_manifest(root)
     emb_of = {r["uid"]: r["embodiment"] for r in read_episodes(root) if r["status"] == "ok"}
-    values: dict[str, dict[str, list]] = {n: {"state": [], "action": []} for n in manifest["embodiments"]}
+    values: dict[str, dict[str, list]] = {n: {"state": [], "action": [], "relative": []}
+                                          for n in manifest["embodiments"]}
+    rel = {n: np.array(Embodiment(spec).relative_index(), int) for n, spec in manifest["embodiments"].items()}
     for shard in manifest["shards"]:
-        path, n = root / shard["path"], 0
+        path, n, sample = root / shard["path"], 0, {}
         for key, suffix, data in scan(path, lambda _, suffix: suffix in WANT):
             if episode_of(key) not in emb_of:
                 raise DatasetError(f"{path}: key {key}: episode not in episodes.parquet")
-            a = decode_npy(data)
+            a, name = decode_npy(data), emb_of[episode_of(key)]
             if suffix == "state.npy":
-                values[emb_of[episode_of(key)]]["state"].append(a)
+                values[name]["state"].append(a)
                 n += 1
-            else:
-                values[emb_of[episode_of(key)]]["action"].append(a[0])
+            elif suffix == "action.npy":
+                values[name]["action"].append(a[0])
+            if sample.get("key") != key:
+                sample = {"key": key}
+            sample[suffix] = a
+            if len(sample) == len(WANT) + 1:   # a sample's state, chunk and mask: its relative chunk
+                chunk, idx = sample["action.npy"].astype(np.float64), rel[name]
+                chunk[:, idx >= 0] -= sample["state.npy"].astype(np.float64)[idx[idx >= 0]]
+                values[name]["relative"].append(chunk[sample["action_mask.npy"].astype(bool)])
         if n != shard["samples"]:
             # tarfile ends quietly at a cut-off header: never compute statistics over part of a shard.
             raise DatasetError(f"{path}: {n} samples, the manifest says {shard['samples']} (run dustdata validate)")
@@ -61,6 +73,10 @@ def compute(root: str | Path, on_shard=None) -> dict:
             if rows and emb.dim_names(which):
                 entry[which] = summarize(np.stack(rows), emb.dim_names(which))
                 entry[which]["norm"] = emb.norm_modes(which)
+        rows = values[name]["relative"]
+        if rows and emb.dim_names("action") and sum(len(r) for r in rows):
+            entry["action_relative"] = summarize(np.concatenate(rows), emb.dim_names("action"))
+            entry["action_relative"].update(norm=emb.norm_modes("action"), state_index=emb.relative_index())
         out["embodiments"][name] = entry
     return out
 

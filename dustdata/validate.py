@@ -127,6 +127,8 @@ class _ShardCheck:
             expected |= {"action.npy", "action_mask.npy"}
         if m.get("privileged"):
             expected.add("privileged.npy")
+        if m.get("condition"):
+            expected.add("cond.npy")
         for name in sorted(expected - set(members)):
             self.problem(where, f"member {name} missing")
         extra = {n for n in members if n not in expected and not n.endswith(".emb.npy")}
@@ -142,6 +144,8 @@ class _ShardCheck:
         if m.get("privileged") and "privileged.npy" in members:
             self.array(where, "privileged.npy", members["privileged.npy"],
                        (m["privileged"]["tokens"], m["privileged"]["dim"]), np.float16)
+        if m.get("condition") and "cond.npy" in members:
+            self.condition(where, members["cond.npy"], m["condition"])
         for name in members:
             if name.endswith(".emb.npy"):
                 self.array(where, name, members[name], None, np.float16)
@@ -160,6 +164,17 @@ class _ShardCheck:
                 members["instruction.txt"].decode()
             except UnicodeDecodeError:
                 self.problem(f"{where}: member instruction.txt", "not UTF-8")
+
+    def condition(self, where: str, data: bytes, info: dict) -> None:
+        """{key}.cond.npy: float16 [n, dim] with 1 <= n <= the manifest's tokens (variable length, no padding)."""
+        self.array(where, "cond.npy", data, None, np.float16)
+        try:
+            shape = decode_npy(data).shape
+        except Exception:  # noqa: BLE001 - array() said it already
+            return
+        if len(shape) != 2 or shape[1] != info["dim"] or not 1 <= shape[0] <= info["tokens"]:
+            self.problem(f"{where}: member cond.npy",
+                         f"shape {list(shape)}, expected [1..{info['tokens']}, {info['dim']}]")
 
     def array(self, where: str, name: str, data: bytes, shape, dtype) -> None:
         at = f"{where}: member {name}"

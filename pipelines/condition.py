@@ -17,6 +17,11 @@ inference (frames embedded live, or read from `.emb.npy`) both call `build_condi
 A `scene` layout (tokens, dim) replaces all of it: the condition is a per-sample
 `{key}.privileged.npy` of ground-truth scene tokens (DustBench's object poses and roles,
 dustdata/sim/dustbench/privileged.py), its last channel 1 on real tokens: no frames, no text.
+
+A `vlm` layout (tokens, dim) replaces it too: the condition is a frozen vision-language model's token
+states over the layout cameras' current frames and the instruction (dustdata/embed/vlm.py), read from
+each sample's `{key}.cond.npy` (float16 [n, dim], real tokens only) or run live, zero-padded to `tokens`
+with cond_mask False past n. D_c is the VLM's width; `cameras` is the order of the images in the prompt.
 """
 from __future__ import annotations
 
@@ -51,8 +56,17 @@ class ConditionLayout:
     grid: int = EMBEDDED_GRID
     max_text_tokens: int = 16
     scene: tuple[int, int] | None = None   # (tokens, dim) of a privileged scene-state condition
+    vlm: tuple[int, int] | None = None     # (tokens, dim) of a VLM token-state condition
 
     def __post_init__(self):
+        if self.vlm is not None:
+            if self.scene is not None or len(self.vlm) != 2 or min(self.vlm) < 1 or not self.cameras:
+                raise ValueError(f"a VLM condition needs (tokens, dim) >= 1, at least one camera and no scene; got "
+                                 f"{self.vlm}, cameras {list(self.cameras)}")
+            object.__setattr__(self, "vlm", tuple(int(v) for v in self.vlm))
+            if self.grid not in GRIDS:   # the world-model target's grid still
+                raise ValueError(f"vision_grid must be one of {GRIDS}, got {self.grid}")
+            return
         if self.scene is not None:
             if len(self.scene) != 2 or min(self.scene) < 1:
                 raise ValueError(f"a scene condition needs (tokens, dim) >= 1, got {self.scene}")
@@ -74,6 +88,8 @@ class ConditionLayout:
         """N_c."""
         if self.scene is not None:
             return self.scene[0]
+        if self.vlm is not None:
+            return self.vlm[0]
         return len(self.cameras) * self.vision_tokens + self.max_text_tokens
 
     @property
@@ -81,6 +97,8 @@ class ConditionLayout:
         """D_c."""
         if self.scene is not None:
             return self.scene[1]
+        if self.vlm is not None:
+            return self.vlm[1]
         return self.vision_dim + self.text_dim + len(self.cameras) + 1
 
     def to_dict(self) -> dict:
@@ -88,13 +106,30 @@ class ConditionLayout:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ConditionLayout":
-        return cls(**dict(d, cameras=tuple(d["cameras"]), scene=tuple(d["scene"]) if d.get("scene") else None))
+        return cls(**dict(d, cameras=tuple(d["cameras"]), scene=tuple(d["scene"]) if d.get("scene") else None,
+                          vlm=tuple(d["vlm"]) if d.get("vlm") else None))
 
 
 def scene_condition(tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Privileged scene tokens [..., N, D] (last channel 1 on real tokens) -> (cond float32, cond_mask bool)."""
     tokens = np.asarray(tokens, np.float32)
     return tokens, tokens[..., -1] > 0.5
+
+
+def vlm_condition(tokens, layout: ConditionLayout) -> tuple[np.ndarray, np.ndarray]:
+    """VLM token states: one sample's [n, D] or a list of them (each its real tokens only) -> (cond float32
+    [(B,) N_c, D], cond_mask bool [(B,) N_c]), zero-padded to the layout's N_c; past it they are cut."""
+    single = isinstance(tokens, np.ndarray) and tokens.ndim == 2
+    rows = [tokens] if single else list(tokens)
+    n_c, d = layout.vlm
+    cond = np.zeros((len(rows), n_c, d), np.float32)
+    mask = np.zeros((len(rows), n_c), bool)
+    for i, t in enumerate(rows):
+        if t.ndim != 2 or t.shape[1] != d:
+            raise ValueError(f"VLM tokens of shape {list(t.shape)}, the layout has {d} channels")
+        n = min(len(t), n_c)
+        cond[i, :n], mask[i, :n] = t[:n], True
+    return (cond[0], mask[0]) if single else (cond, mask)
 
 
 def build_condition(frame_tokens: dict[str, np.ndarray], text_tokens: np.ndarray, text_mask: np.ndarray,

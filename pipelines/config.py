@@ -43,10 +43,14 @@ class TrainConfig:
     max_state_dim: int = 0                         # 0: the mixture's largest
     max_action_dim: int = 0
     vision_grid: int = 4
+    action_frame: str = "absolute"                 # "relative": chunk rows minus the state s_t (paired dims)
     max_text_tokens: int = 16
     cameras: list = field(default_factory=list)    # condition cameras; empty: all
-    condition: str = "embedded"
+    condition: str = "embedded"                    # embedded | live | privileged | vlm | vlm_live
     vision: str = ""                               # live mode: the frozen tower (load_vision spec)
+    vlm: str = ""                                  # vlm_live: the frozen VLM's local folder (vlm:DIR or DIR)
+    vlm_layer: int = 0                             # vlm_live: its LLM layer (1..N, negative from the end; 0: N // 2)
+    trust_remote_code: bool = False                # vlm_live: run the VLM folder's own model code
     seed: int = 0
     steps: int = 1000
     batch_size: int = 32
@@ -76,7 +80,9 @@ class TrainConfig:
                   (bool(self.data), "no [[data]] entries: a run needs at least one dataset"),
                   (self.ckpt_every >= 1 and self.keep >= 1 and self.log_every >= 1,
                    "ckpt_every, keep and log_every must be >= 1"),
-                  (0 <= self.warmup < 1, f"warmup is a fraction of the steps in [0, 1), got {self.warmup}")]
+                  (0 <= self.warmup < 1, f"warmup is a fraction of the steps in [0, 1), got {self.warmup}"),
+                  (self.action_frame in ("absolute", "relative"),
+                   f"action_frame must be 'absolute' or 'relative', got {self.action_frame!r}")]
         for ok, message in checks:
             if not ok:
                 raise ConfigError(message)

@@ -33,7 +33,10 @@ shuffle, world size, workers):
 Every count involved comes from the manifests, so resuming at batch n skips whole blocks without
 reading them; only the block it lands in is read. In `embedded` mode only the `.emb.npy`, `.npy`,
 instruction and meta members are decoded, never a JPEG; `live` mode decodes the JPEGs and runs the
-frozen tower in the loader instead.
+frozen tower in the loader instead. `vlm` reads each sample's precomputed VLM token states
+(`.cond.npy`, dustdata/embed/vlm.py) as the whole condition; `vlm_live` runs the frozen VLM in the
+loader on the layout cameras' JPEGs and the instruction instead. Both read the world-model target from
+the target camera's `.emb.npy`.
 A shard that fails to read, disagrees with its manifest or holds a cut episode is skipped, counted
 (`loader.dataset.corrupt_shards`) and logged; its block's positions are filled from the block's
 other shards (or, if none reads, the next block's), so every later position stays where it was.
@@ -57,13 +60,16 @@ from dustdata.embodiment import Embodiment
 from dustdata.samples import decode_jpeg, decode_npy
 from dustdata.shards.manifest import DatasetError
 from dustdata.shards.reader import Dataset, ErrorPolicy
-from pipelines.condition import EMBEDDED_GRID, ConditionLayout, build_condition, pool_grid, scene_condition
+from pipelines.condition import EMBEDDED_GRID, ConditionLayout, build_condition, pool_grid, scene_condition, \
+    vlm_condition
 from pipelines.normalize import Normalizer, combine
 
 log = logging.getLogger(__name__)
 
-CONDITIONS = ("embedded", "live", "privileged")
+CONDITIONS = ("embedded", "live", "privileged", "vlm", "vlm_live")
+VLM_CONDITIONS = ("vlm", "vlm_live")
 SCENE_MEMBER = "privileged.npy"
+COND_MEMBER = "cond.npy"
 DEFAULT_SHUFFLE = 1000
 ENTRY_KEYS = {"path", "weight", "shards"}
 # What makes two datasets' embeddings one space: the tower's weights and output, and the text model's.
@@ -91,6 +97,8 @@ class _Dataset:
     embedder: dict | None
     stats: str | None        # stats.json, if `dustdata stats` ran
     privileged: dict | None = None   # the manifest's scene-state description, if annotated
+    condition: dict | None = None    # the manifest's precomputed VLM condition, if any
+    all_cameras: list[str] = field(default_factory=list)   # every camera of the dataset (its JPEGs)
 
     @property
     def instructions(self) -> tuple[str, str]:
@@ -117,11 +125,14 @@ class MixtureSpec:
     condition: str = "embedded"
     vision: str | None = None                     # the tower's spec, live mode
     embedder: dict = field(default_factory=dict)  # provenance of the vision tower and the text model
+    vlm: dict | None = None                       # provenance of the VLM condition (vlm, vlm_live), with `tokens`
 
     @classmethod
     def from_config(cls, entries: list[dict], *, k: int | None = None, vision_grid: int = EMBEDDED_GRID,
                     max_text_tokens: int = 16, cameras: list[str] | None = None, condition: str = "embedded",
-                    vision: str | None = None, max_state_dim: int = 0, max_action_dim: int = 0) -> "MixtureSpec":
+                    vision: str | None = None, max_state_dim: int = 0, max_action_dim: int = 0,
+                    vlm: str | None = None, vlm_layer: int | None = None, trust_remote_code: bool = False,
+                    action_frame: str = "absolute") -> "MixtureSpec":
         """entries: [{"path": dir or [dirs], "weight": w (default 1), "shards": [urls] (optional)}, ...].
 
         An entry's datasets share its weight (their shards are pooled). `shards` replaces one dataset's
@@ -130,7 +141,10 @@ class MixtureSpec:
         condition: "embedded" reads `.emb.npy`; "live" runs the tower `vision` (a load_vision spec) on
         the JPEGs in the loader; "privileged" reads each sample's ground-truth scene tokens
         (`.privileged.npy`, the manifest's `privileged`) as the whole condition, no frames or text (the
-        world-model target is still the embedded target camera).
+        world-model target is still the embedded target camera); "vlm" reads each sample's precomputed VLM
+        token states (`.cond.npy`, the manifest's `condition`: `dustdata embed --condition vlm:DIR`);
+        "vlm_live" runs the VLM `vlm` (a local folder; `vlm_layer`, `trust_remote_code`) in the loader on
+        the JPEGs of `cameras` (default: all, each dataset must have them) and the instruction.
         max_state_dim, max_action_dim: pad to these (0: the mixture's largest), e.g. to keep a pretrained
         model's state and action heads for a finetuning mixture.
         """
@@ -138,12 +152,14 @@ class MixtureSpec:
             raise LoaderError(f"condition must be one of {', '.join(CONDITIONS)}, got {condition!r}")
         if condition == "live" and not vision:
             raise LoaderError("condition='live' needs vision=SPEC (tiny, siglip:DIR or dinov2:DIR)")
+        if condition == "vlm_live" and not vlm:
+            raise LoaderError("condition='vlm_live' needs vlm=DIR (a local vision-language model folder)")
         if not entries:
             raise LoaderError("a mixture needs at least one entry {'path': ..., 'weight': ...}")
         sources = [_source(i, e, condition) for i, e in enumerate(entries)]
         datasets = [d for s in sources for d in s.datasets]
         k = _one_k(datasets, k)
-        if condition in ("embedded", "privileged"):
+        if condition != "live":
             embedder = _one_embedder(datasets)
             d_v, d_t = int(embedder["dim"]), int(embedder["text"]["dim"])
         else:
@@ -159,6 +175,11 @@ class MixtureSpec:
             if given and given < largest:
                 raise LoaderError(f"max_{which}_dim={given} is smaller than the {which} of {name} ({largest} dims)")
             dims.append(max(given, largest))
+        if condition in VLM_CONDITIONS:
+            record, layout = _vlm_layout(datasets, condition, cameras, d_v, d_t, vision_grid, max_text_tokens, vlm,
+                                         vlm_layer, trust_remote_code)
+            normalizer = _normalizer(datasets, embodiments, action_frame)
+            return cls(sources, k, *dims, layout, normalizer, condition, vision, embedder, record)
         have = list(dict.fromkeys(c for d in datasets for c in d.cameras))
         scene = None
         if condition == "privileged":   # the scene tokens are the whole condition: no camera enters it
@@ -177,7 +198,8 @@ class MixtureSpec:
             layout = ConditionLayout(tuple(cameras or have), d_v, d_t, int(vision_grid), int(max_text_tokens), scene)
         except ValueError as exc:
             raise LoaderError(str(exc)) from None
-        return cls(sources, k, *dims, layout, _normalizer(datasets, embodiments), condition, vision, embedder)
+        normalizer = _normalizer(datasets, embodiments, action_frame)
+        return cls(sources, k, *dims, layout, normalizer, condition, vision, embedder)
 
     @property
     def samples(self) -> int:
@@ -189,7 +211,7 @@ class MixtureSpec:
         return {"d_s": self.state_dim, "d_a": self.action_dim, "k": self.k, "N_v": lay.vision_tokens,
                 "D_v": lay.vision_dim, "D_t": lay.text_dim, "D_c": lay.dim, "N_c": lay.tokens,
                 "cameras": list(lay.cameras), "samples": self.samples, "condition": self.condition,
-                "embedder": self.embedder,
+                "embedder": self.embedder, "vlm": self.vlm,
                 "embodiments": {n: {"id": e["id"], "state_dim": len(e["state"]["offset"]),
                                     "action_dim": len(e["action"]["offset"])}
                                 for n, e in self.normalizer.embodiments.items()},
@@ -201,6 +223,13 @@ class MixtureSpec:
         desc = {"sources": [[[d.sha256 for d in s.datasets], s.weight] for s in self.sources], "k": self.k,
                 "dims": [self.state_dim, self.action_dim], "layout": self.layout.to_dict(), "condition": self.condition,
                 "embedder": _embedder_key(self.embedder)}
+        if any(self.normalizer.relative(n) for n in self.normalizer.embodiments
+               if self.normalizer.embodiments[n].get("action")):
+            desc["action_frame"] = "relative"   # only then, as for the VLM below
+        if self.vlm is not None:   # only then: the fingerprints of runs without a VLM stay what they were
+            from dustdata.embed.vlm import match_key
+
+            desc["vlm"] = match_key(self.vlm)
         return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()
 
 
@@ -222,14 +251,17 @@ def _open(root: Path, shards: list[str] | None, condition: str) -> _Dataset:
     except DatasetError as exc:
         raise LoaderError(str(exc)) from None
     m = ds.manifest
-    if condition in ("embedded", "privileged") and m["embedder"] is None:
+    if condition != "live" and m["embedder"] is None:
         raise LoaderError(f"{root}: has no embeddings; run `dustdata embed {root}` first (or use condition='live')")
+    if condition == "vlm" and not m.get("condition"):
+        raise LoaderError(f"{root}: has no precomputed VLM condition (`.cond.npy`); run `dustdata embed {root} "
+                          f"-o OUT --condition vlm:DIR` first (or use condition='vlm_live' with vlm=DIR)")
     if condition == "privileged" and not m.get("privileged"):
         raise LoaderError(f"{root}: has no privileged scene state (`.privileged.npy`); DustBench recordings get it "
                           f"with `python -m dustdata.sim.dustbench privileged {root} -o OUT`")
     if shards is not None and len(shards) != len(m["shards"]):
         raise LoaderError(f"{root}: {len(shards)} shard URLs given, the manifest lists {len(m['shards'])} shards")
-    if condition in ("embedded", "privileged"):
+    if condition != "live":
         cameras, target = list(m["embedder"]["cameras"]), m["embedder"]["target_camera"]
     else:
         from dustdata.embed.run import target_camera
@@ -239,7 +271,8 @@ def _open(root: Path, shards: list[str] | None, condition: str) -> _Dataset:
     return _Dataset(root=str(root), urls=list(shards) if shards is not None else [str(p) for p in ds.shard_paths],
                     samples=[s["samples"] for s in m["shards"]], sha256=[s["sha256"] for s in m["shards"]],
                     k=m["k"], cameras=cameras, target=target, embodiments=m["embodiments"], embedder=m["embedder"],
-                    stats=str(root / m["stats"]["path"]) if m["stats"] else None, privileged=m.get("privileged"))
+                    stats=str(root / m["stats"]["path"]) if m["stats"] else None, privileged=m.get("privileged"),
+                    condition=m.get("condition"), all_cameras=list(ds.cameras))
 
 
 def _one_k(datasets: list[_Dataset], k: int | None) -> int:
@@ -271,6 +304,47 @@ def _one_embedder(datasets: list[_Dataset]) -> dict:
     return {k: v for k, v in first.embedder.items() if k != "instructions"}
 
 
+def _vlm_layout(datasets: list[_Dataset], condition: str, cameras: list[str] | None, d_v: int, d_t: int, grid: int,
+                max_text_tokens: int, vlm: str | None, layer: int | None, trust_remote_code: bool
+                ) -> tuple[dict, ConditionLayout]:
+    """The VLM condition's provenance (with `tokens`, the mixture's longest prompt) and its layout."""
+    from dustdata.embed import EmbedError
+    from dustdata.embed.vlm import load_vlm, match_key, max_tokens
+
+    if condition == "vlm":
+        first = datasets[0]
+        for d in datasets:
+            if match_key(d.condition) != match_key(first.condition):
+                diff = sorted(k for k in match_key(first.condition) if d.condition.get(k) != first.condition.get(k))
+                raise LoaderError(f"{d.root}: its VLM condition differs from {first.root}'s ({', '.join(diff)}); a "
+                                  f"mixture needs one (embed both with the same --condition, --layer and --cameras)")
+        record = dict(first.condition, tokens=max(int(d.condition["tokens"]) for d in datasets))
+        if cameras and list(cameras) != list(record["cameras"]):
+            raise LoaderError(f"cameras {', '.join(cameras)}: the precomputed VLM condition holds the frames of "
+                              f"{', '.join(record['cameras'])}, in that order; leave cameras empty or name those")
+        if vlm:
+            log.warning("vlm=%s is not used with condition='vlm': the tokens are read from the datasets", vlm)
+    else:
+        try:
+            model = load_vlm(vlm, layer=layer or None, trust_remote_code=trust_remote_code)
+        except EmbedError as exc:
+            raise LoaderError(str(exc)) from None
+        cams = list(cameras) if cameras else list(dict.fromkeys(c for d in datasets for c in d.all_cameras))
+        record = {**model.provenance(), "cameras": cams, "tokens": 0}
+        for d in datasets:
+            missing = [c for c in cams if c not in d.all_cameras]
+            if missing:
+                raise LoaderError(f"{d.root}: has no camera {missing[0]!r}; every dataset of a vlm_live mixture needs "
+                                  f"all the condition cameras ({', '.join(cams)}), or set cameras")
+            record["tokens"] = max(record["tokens"], max_tokens(model, d.root, cams))
+    try:
+        layout = ConditionLayout(tuple(record["cameras"]), d_v, d_t, int(grid), int(max_text_tokens),
+                                 vlm=(record["tokens"], record["dim"]))
+    except ValueError as exc:
+        raise LoaderError(str(exc)) from None
+    return json.loads(json.dumps(record)), layout
+
+
 def _embodiments(datasets: list[_Dataset]) -> dict[str, Embodiment]:
     """Every embodiment of the mixture; one spec per name and one name per id."""
     seen: dict[str, tuple[str, dict]] = {}
@@ -284,7 +358,8 @@ def _embodiments(datasets: list[_Dataset]) -> dict[str, Embodiment]:
     return {name: Embodiment(spec) for name, (_, spec) in seen.items()}
 
 
-def _normalizer(datasets: list[_Dataset], embodiments: dict[str, Embodiment]) -> Normalizer:
+def _normalizer(datasets: list[_Dataset], embodiments: dict[str, Embodiment], action_frame: str = "absolute"
+                ) -> Normalizer:
     """From each dataset's stats.json, joined per embodiment over the datasets that hold it."""
     found: dict[str, list[dict]] = {}
     for d in datasets:
@@ -305,7 +380,19 @@ def _normalizer(datasets: list[_Dataset], embodiments: dict[str, Embodiment]) ->
             found.setdefault(name, []).append(entry)
     joined = {n: {w: combine([e[w] for e in entries]) for w in ("state", "action") if embodiments[n].dim_names(w)}
               for n, entries in found.items()}
-    return Normalizer.from_stats(embodiments, {n: joined.get(n, {}) for n in embodiments})
+    if action_frame == "relative":
+        for n, entries in found.items():
+            if any("action_relative" not in e for e in entries) and embodiments[n].dim_names("action"):
+                where = next(d.root for d in datasets if n in d.embodiments)
+                raise LoaderError(f"{where}: its stats.json has no relative action statistics (action_frame = "
+                                  f"'relative'); re-run `dustdata stats {where}`")
+        for n, entries in found.items():
+            if embodiments[n].dim_names("action"):
+                joined[n]["action_relative"] = combine([e["action_relative"] for e in entries])
+    try:
+        return Normalizer.from_stats(embodiments, {n: joined.get(n, {}) for n in embodiments}, action_frame)
+    except ValueError as exc:
+        raise LoaderError(str(exc)) from None
 
 
 # -- reading: shards -> parts (decoded, paired, normalized) -------------------------------------------
@@ -331,6 +418,7 @@ class _Part:
     text_row: np.ndarray           # [n] row of `text`
     embodiment: np.ndarray         # [n] ids
     scene: np.ndarray | None = None  # [n, N_c, D_c] privileged scene tokens (condition "privileged")
+    cond: list | None = None         # n x float16 [n_i, D_c] VLM token states, real tokens only (vlm, vlm_live)
 
 
 def _member(raw: dict, name: str, fn=None):
@@ -364,6 +452,7 @@ class _Reader:
         self._datasets: dict[str, Dataset] = {}
         self._tables: dict[str, tuple] = {}
         self._towers = None
+        self._vlm = None
 
     def part(self, d: _Dataset, i: int) -> _Part | None:
         """Shard i of d as a part, or None (counted and logged) if it is corrupt."""
@@ -378,12 +467,17 @@ class _Reader:
 
     def _read(self, d: _Dataset, i: int) -> _Part:
         spec, live = self.spec, self.spec.condition == "live"
-        cams = [c for c in spec.layout.cameras if c in d.cameras]
+        vlm = spec.layout.vlm is not None   # the condition is the VLM's: only the target camera's frame tokens
+        cams = [] if vlm else [c for c in spec.layout.cameras if c in d.cameras]
         suffix = ".jpg" if live else ".emb.npy"
         wanted = {"meta.json", "state.npy", "action.npy", "action_mask.npy", "instruction.txt",
                   *(f"{c}{suffix}" for c in {*cams, d.target})}
         if spec.layout.scene is not None:
             wanted.add(SCENE_MEMBER)
+        if spec.condition == "vlm":
+            wanted.add(COND_MEMBER)
+        elif spec.condition == "vlm_live":
+            wanted |= {f"{c}.jpg" for c in spec.layout.cameras}
         if d.root not in self._datasets:
             self._datasets[d.root] = Dataset(d.root)
         policy = ErrorPolicy("warn")
@@ -414,7 +508,13 @@ class _Reader:
             return pool_grid(_float32(out), spec.layout.grid)
 
         frames = {c: tokens(c) for c in dict.fromkeys([*cams, d.target])}
-        text, text_mask, text_row = self._text(d, raws)
+        if vlm:
+            m, n = spec.layout.max_text_tokens, len(raws)
+            text, text_mask, text_row = (np.zeros((1, m, spec.layout.text_dim), np.float32), np.zeros((1, m), bool),
+                                         np.zeros(n, np.int64))
+        else:
+            text, text_mask, text_row = self._text(d, raws)
+        cond = self._vlm_cond(raws) if vlm else None
         scene = None
         if spec.layout.scene is not None:
             scene = np.stack([_member(r, SCENE_MEMBER, decode_npy) for r in raws])
@@ -424,7 +524,29 @@ class _Reader:
             scene = _float32(scene)
         return _Part(keys=[r["__key__"] for r in raws], frames={c: frames[c] for c in cams},
                      target=frames[d.target], future=future, text=text, text_mask=text_mask, text_row=text_row,
-                     scene=scene, **self._robot(d, raws, metas))
+                     scene=scene, cond=cond, **self._robot(d, raws, metas))
+
+    def _vlm_cond(self, raws: list[dict]) -> list[np.ndarray]:
+        """Each sample's VLM token states, float16 [n_i, D]: read (vlm) or run on its frames (vlm_live)."""
+        lay = self.spec.layout
+        if self.spec.condition == "vlm":
+            out = [_member(r, COND_MEMBER, decode_npy) for r in raws]
+            for r, t in zip(raws, out):
+                if t.dtype != np.float16 or t.ndim != 2 or t.shape[1] != lay.dim or not 1 <= len(t) <= lay.tokens:
+                    raise _Corrupt(f"key {r['__key__']}: member {COND_MEMBER} is {t.dtype} {list(t.shape)}, expected "
+                                   f"float16 [1..{lay.tokens}, {lay.dim}]")
+            return out
+        if self._vlm is None:
+            from dustdata.embed.vlm import load_vlm
+
+            v = self.spec.vlm
+            self._vlm = load_vlm(v["model"], layer=v["layer"], trust_remote_code=v.get("trust_remote_code", False))
+            if self._vlm.weights_sha256 != v["weights_sha256"]:
+                raise LoaderError(f"vlm:{v['model']}: its weights changed since the mixture was set up")
+        obs = [([_member(r, f"{c}.jpg", decode_jpeg) for c in lay.cameras], _member(r, "instruction.txt", bytes.decode))
+               for r in raws]
+        got = self._vlm.embed(obs)
+        return [t[:n] for t, n in zip(got["tokens"], got["mask"].sum(1))]
 
     def _pairs(self, raws: list[dict], metas: list[dict]) -> np.ndarray:
         """Row of sample t+k for each row, after checking every episode is whole and in t order."""
@@ -653,9 +775,13 @@ class MixtureStream(IterableDataset):
                "embodiment": np.zeros(b, np.int64)}
         keys = [""] * b
         scene = np.zeros((b, lay.tokens, lay.dim), np.float32) if lay.scene is not None else None
+        vlm = [None] * b if lay.vlm is not None else None
         for part, rows, where in picks:
             if scene is not None:
                 scene[where] = part.scene[rows]
+            if vlm is not None:
+                for w, r in zip(where, rows):
+                    vlm[w] = part.cond[r]
             for cam, tokens in part.frames.items():
                 frames[cam][where] = tokens[rows]
                 present[cam][where] = True
@@ -669,6 +795,8 @@ class MixtureStream(IterableDataset):
                 keys[w] = part.keys[r]
         if scene is not None:
             out["cond"], out["cond_mask"] = scene_condition(scene)
+        elif vlm is not None:
+            out["cond"], out["cond_mask"] = vlm_condition(vlm, lay)
         else:
             out["cond"], out["cond_mask"] = build_condition(frames, text, text_mask, lay, frame_mask=present)
         batch = {name: torch.from_numpy(a) for name, a in out.items()}

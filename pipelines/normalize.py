@@ -8,6 +8,7 @@ import numpy as np
 
 from dustdata.embodiment import Embodiment
 
+ACTION_FRAMES = ("absolute", "relative")   # the relative frame: chunk rows minus the state they start from
 
 
 def _affine(mode: str, s: dict, i: int) -> tuple[float, float]:
@@ -52,17 +53,35 @@ class Normalizer:
         self._by = {**embodiments, **{e["id"]: e for e in embodiments.values()}}
 
     @classmethod
-    def from_stats(cls, specs: dict[str, Embodiment], stats: dict[str, dict]) -> "Normalizer":
-        """specs: name -> Embodiment; stats: name -> {"state": summary, "action": summary} (dustdata.stats)."""
+    def from_stats(cls, specs: dict[str, Embodiment], stats: dict[str, dict], action_frame: str = "absolute"
+                   ) -> "Normalizer":
+        """specs: name -> Embodiment; stats: name -> {"state": summary, "action": summary, "action_relative":
+        summary} (dustdata.stats). action_frame "relative": every chunk row of an action dim paired with a
+        state dim (Embodiment.relative_index) is taken relative to the sample's state s_t first, and
+        normalized by the statistics of those differences."""
+        if action_frame not in ACTION_FRAMES:
+            raise ValueError(f"action_frame must be one of {', '.join(ACTION_FRAMES)}, got {action_frame!r}")
         out = {}
         for name, emb in specs.items():
             entry = {"id": emb.id}
             for which in ("state", "action"):
                 modes = emb.norm_modes(which)
-                maps = [_affine(m, stats[name][which], i) for i, m in enumerate(modes)] if modes else []
+                source = stats[name].get(which) if modes else None
+                if which == "action" and modes and action_frame == "relative":
+                    source = stats[name].get("action_relative")
+                    if source is None:
+                        raise KeyError(f"{name}: stats.json has no relative action statistics (written by "
+                                       f"`dustdata stats` since action_frame was added): re-run it")
+                maps = [_affine(m, source, i) for i, m in enumerate(modes)] if modes else []
                 entry[which] = {"norm": modes, "offset": [o for o, _ in maps], "scale": [s for _, s in maps]}
+            if action_frame == "relative" and emb.dim_names("action"):
+                entry["action"]["state_index"] = emb.relative_index()
             out[name] = entry
         return cls(out)
+
+    def relative(self, embodiment: str | int) -> bool:
+        """Whether this embodiment's actions are normalized relative to the state (denormalizing needs it)."""
+        return any(i >= 0 for i in self._params(embodiment, "action").get("state_index", []))
 
     def to_dict(self) -> dict:
         return {"embodiments": self.embodiments}
@@ -85,6 +104,10 @@ class Normalizer:
             if x is not None and x.shape[-1] != len(p["offset"]):
                 raise ValueError(f"embodiment {embodiment!r}: {which} has {x.shape[-1]} dims, "
                                  f"expected {len(p['offset'])}")
+            if x is not None and which == "action" and self.relative(embodiment):
+                idx = np.asarray(p["state_index"])
+                x = x.copy()
+                x[..., idx >= 0] -= np.asarray(state, np.float32)[..., None, idx[idx >= 0]]   # a_{t+i} - s_t
             out.append(None if x is None else self._forward(p, x))
         return tuple(out)
 
@@ -95,8 +118,10 @@ class Normalizer:
         y[..., clip] = np.clip(y[..., clip], -1.0, 1.0)
         return y
 
-    def denormalize_action(self, embodiment: str | int, action: np.ndarray) -> np.ndarray:
-        """Normalized action [..., d] (d >= d_a: padding dims are dropped) -> [..., d_a] in the robot's units."""
+    def denormalize_action(self, embodiment: str | int, action: np.ndarray, state: np.ndarray | None = None
+                           ) -> np.ndarray:
+        """Normalized action [..., d] (d >= d_a: padding dims are dropped) -> [..., d_a] in the robot's units;
+        `state` [..., d_s] (robot units, the state the chunk was planned from) when the frame is relative."""
         p = self._params(embodiment, "action")
         a = np.asarray(action, np.float32)
         if a.shape[-1] < len(p["offset"]):
@@ -105,4 +130,10 @@ class Normalizer:
         x = a * np.asarray(p["scale"], np.float32) + np.asarray(p["offset"], np.float32)
         binary = np.array([m == "binary" for m in p["norm"]], bool)
         x[..., binary] = (a[..., binary] > 0).astype(np.float32)
+        if self.relative(embodiment):
+            if state is None:
+                raise ValueError(f"embodiment {embodiment!r}: actions are relative to the state; pass state=")
+            idx = np.asarray(p["state_index"])
+            s = np.asarray(state, np.float32)
+            x[..., idx >= 0] += s[..., idx[idx >= 0]] if x.ndim == s.ndim else s[..., None, idx[idx >= 0]]
         return x

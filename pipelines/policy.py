@@ -10,9 +10,14 @@ from, or from `vision="siglip:DIR"`, and must hash the same),
 pooled and laid out exactly as the training loader does (pipelines/condition.py), rounded through
 float16 as the stored embeddings were. The state is normalized with the run's statistics and the
 sampled chunk de-normalized. `reset(seed)` seeds the sampling noise, so an episode is reproducible.
+
+A run conditioned on a VLM (`condition = "vlm"` or `"vlm_live"`) loads that VLM instead of the tower and
+MiniLM: from the local folder its datasets were embedded from (or `vlm="vlm:DIR"`), weights and processor
+files hash-checked, and builds the same token states live from the frames and the instruction.
 """
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +25,11 @@ import torch
 
 from dust_model import DustConfig, build
 from pipelines import checkpoint
-from pipelines.condition import ConditionLayout, build_condition, scene_condition
+from pipelines.condition import ConditionLayout, build_condition, scene_condition, vlm_condition
 from pipelines.normalize import Normalizer
+
+
+log = logging.getLogger(__name__)
 
 
 class PolicyError(ValueError):
@@ -29,8 +37,8 @@ class PolicyError(ValueError):
 
 
 class Policy:
-    def __init__(self, model, meta: dict, tower, text, device: str = "cpu"):
-        self.model, self.meta, self.tower, self.text = model.eval(), meta, tower, text
+    def __init__(self, model, meta: dict, tower, text, device: str = "cpu", vlm=None):
+        self.model, self.meta, self.tower, self.text, self.vlm = model.eval(), meta, tower, text, vlm
         self.device = torch.device(device)
         self.cfg: DustConfig = model.cfg
         self.layout = ConditionLayout.from_dict(meta["layout"])
@@ -39,9 +47,11 @@ class Policy:
         self.generator = torch.Generator(self.device).manual_seed(0)
         self.last_nfe = 0
         self.ema = False   # whether the weights are the run's EMA (set by load)
+        self._cut_warned = False
 
     @classmethod
-    def load(cls, run: str | Path, vision: str | None = None, device: str = "cpu", ema: bool | None = None) -> "Policy":
+    def load(cls, run: str | Path, vision: str | None = None, device: str = "cpu", ema: bool | None = None,
+             vlm: str | None = None) -> "Policy":
         from dustdata.embed import load_text, load_vision
 
         ckpt = checkpoint.resolve(run)
@@ -52,6 +62,11 @@ class Policy:
             raise PolicyError(f"{ckpt}: no EMA weights in this checkpoint (the run was trained with ema = 0)")
         use_ema = has_ema if ema is None else ema
         model.load_state_dict(checkpoint.load_weights(ckpt, ema=use_ema))
+        if meta.get("vlm"):   # the condition is the VLM's alone: no tower or MiniLM at inference
+            policy = cls(model.to(device), dict(meta, checkpoint=str(ckpt)), None, None, device,
+                         vlm=_load_vlm(ckpt, meta["vlm"], vlm, device))
+            policy.ema = bool(use_ema)
+            return policy
         want = meta["embedder"]
         if vision is None:
             if want.get("backend") == "tiny":
@@ -99,6 +114,8 @@ class Policy:
     def conditions(self, observations: list[tuple]) -> list[tuple[np.ndarray, np.ndarray]]:
         """(images, instruction, scene) each -> (cond, cond_mask); the frames of a camera go through the tower
         together (one forward pass per camera and frame size, however many observations)."""
+        if self.layout.vlm is not None:
+            return self._vlm_conditions(observations)
         if self.privileged:
             out = []
             for _, _, scene in observations:
@@ -126,6 +143,22 @@ class Policy:
             out.append(build_condition(f, text["tokens"][0].astype(np.float32), text["mask"][0], self.layout))
         return out
 
+    def _vlm_conditions(self, observations: list[tuple]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The VLM's token states over every layout camera's frame (in the layout's order) and the instruction."""
+        for images, _, _ in observations:
+            missing = [c for c in self.layout.cameras if c not in images]
+            if missing:
+                raise PolicyError(f"no image for camera {missing[0]!r}: this policy's VLM condition reads "
+                                  f"{', '.join(self.cameras)} (got {', '.join(sorted(images)) or 'none'})")
+        got = self.vlm.embed([([np.asarray(images[c], np.uint8) for c in self.layout.cameras], instruction or "")
+                              for images, instruction, _ in observations])
+        lengths = got["mask"].sum(1)
+        if lengths.max(initial=0) > self.layout.tokens and not self._cut_warned:
+            self._cut_warned = True
+            log.warning("a VLM prompt of %d tokens is cut to the %d the run was trained with (said once)",
+                        int(lengths.max()), self.layout.tokens)
+        return [vlm_condition(t[:n], self.layout) for t, n in zip(got["tokens"], lengths)]
+
     def prepare(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, *,
                 embodiment: str | None = None, scene: np.ndarray | None = None) -> dict:
         """One observation as the model's inputs (numpy, unbatched): what act_batch stacks."""
@@ -146,7 +179,8 @@ class Policy:
             state_n, _ = self.normalizer.normalize(name, np.asarray(o["state"], np.float32))
             padded, mask = np.zeros(self.cfg.state_dim, np.float32), np.zeros(self.cfg.state_dim, bool)
             padded[:len(state_n)], mask[:len(state_n)] = state_n, True
-            rows.append({"embodiment": name, "cond": cond, "cond_mask": cond_mask, "state": padded, "state_mask": mask})
+            rows.append({"embodiment": name, "cond": cond, "cond_mask": cond_mask, "state": padded, "state_mask": mask,
+                         "raw_state": np.asarray(o["state"], np.float32)})
         return rows
 
     @torch.no_grad()
@@ -166,9 +200,31 @@ class Policy:
         out = self.model.sample(batch, steps=steps, q=q, mode=mode, generator=generators or [self.generator] * b)
         self.last_nfe = out["nfe"]
         actions = out["action"].float().cpu().numpy()
-        return [self.normalizer.denormalize_action(r["embodiment"], a) for r, a in zip(rows, actions)]
+        # a relative-frame run's chunk is relative to the state it was planned from
+        return [self.normalizer.denormalize_action(r["embodiment"], a, r["raw_state"]) for r, a in zip(rows, actions)]
 
     def act(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, *, embodiment: str | None = None,
             steps: int = 4, q: int = 1, mode: str = "joint", scene: np.ndarray | None = None) -> np.ndarray:
         row = self.prepare(images, state, instruction, embodiment=embodiment, scene=scene)
         return self.act_batch([row], steps=steps, q=q, mode=mode)[0]
+
+
+def _load_vlm(ckpt: Path, want: dict, spec: str | None, device: str):
+    """The run's VLM: from `spec` or the folder its condition was made with; weights and processor hash-checked."""
+    from dustdata.embed import EmbedError
+    from dustdata.embed.vlm import load_vlm, strip_spec
+
+    if spec is None:
+        if not Path(want["model"]).is_dir():
+            raise PolicyError(f"{ckpt}: its condition is the VLM at {want['model']} ({want.get('architecture')}), "
+                              f"not on this machine; pass vlm='vlm:DIR' (the local copy)")
+        spec = want["model"]
+    try:
+        vlm = load_vlm(spec, layer=want["layer"], device=device, trust_remote_code=want.get("trust_remote_code", False))
+    except EmbedError as exc:
+        raise PolicyError(str(exc)) from None
+    for key, what in (("weights_sha256", "weights"), ("processor_sha256", "processor files (tokenizer, templates)")):
+        if getattr(vlm, key) != want.get(key):
+            raise PolicyError(f"vlm:{strip_spec(spec)}: {what} differ from the VLM the run's condition was made with "
+                              f"({want['model']})")
+    return vlm

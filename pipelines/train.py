@@ -62,7 +62,9 @@ def mixture_spec(cfg: TrainConfig, data: list[dict] | None = None) -> MixtureSpe
     return MixtureSpec.from_config(cfg.data if data is None else data, vision_grid=cfg.vision_grid,
                                    max_text_tokens=cfg.max_text_tokens, cameras=cfg.cameras or None,
                                    condition=cfg.condition, vision=cfg.vision or None,
-                                   max_state_dim=cfg.max_state_dim, max_action_dim=cfg.max_action_dim)
+                                   max_state_dim=cfg.max_state_dim, max_action_dim=cfg.max_action_dim,
+                                   vlm=cfg.vlm or None, vlm_layer=cfg.vlm_layer or None,
+                                   trust_remote_code=cfg.trust_remote_code, action_frame=cfg.action_frame)
 
 
 def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
@@ -156,7 +158,7 @@ class Trainer:
                 "config": self.cfg.to_dict(), "normalizer": self.spec.normalizer.to_dict(),
                 "layout": self.spec.layout.to_dict(), "embedder": self.spec.embedder,
                 "embodiments": self.spec.info()["embodiments"], "trained_embodiment_ids": self.trained_ids,
-                "world_size": self.world}
+                "world_size": self.world, **({"vlm": self.spec.vlm} if self.spec.vlm is not None else {})}
 
     def _resume(self, ckpt: Path) -> dict:
         meta = checkpoint.load_meta(ckpt)

@@ -83,8 +83,9 @@ def files_of(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def kill_midway(args: list[str], out: Path, shards: int = 2, timeout_s: float = 120) -> None:
-    """Run `args + ["-o", out]` and SIGKILL it once its journal lists `shards` complete shards."""
+def kill_midway(args: list[str], out: Path, shards: int = 2, timeout_s: float = 120,
+                journal: str = ".dustdata-progress.json") -> None:
+    """Run `args + ["-o", out]` and SIGKILL it once its journal (`out/journal`) lists `shards` complete shards."""
     import json
     import signal
     import subprocess
@@ -93,8 +94,8 @@ def kill_midway(args: list[str], out: Path, shards: int = 2, timeout_s: float = 
     proc = subprocess.Popen(args + ["-o", str(out)], env=dict(os.environ, DUSTDATA_QUIET="1"))
     deadline = time.time() + timeout_s
     while time.time() < deadline and proc.poll() is None:
-        journal = out / ".dustdata-progress.json"
-        if journal.is_file() and len(json.loads(journal.read_text())["shards"]) >= shards:
+        path = out / journal
+        if path.is_file() and len(json.loads(path.read_text())["shards"]) >= shards:
             proc.send_signal(signal.SIGKILL)
             break
         time.sleep(0.005)

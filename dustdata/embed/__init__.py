@@ -2,7 +2,8 @@
 
 `load_vision(spec)` gives a VisionEmbedder (uint8 RGB frames -> patch tokens, pooled 2x2 to 64
 tokens, the world-model target); `load_text()` gives a TextEmbedder (instructions -> token
-states and a sentence vector). Both load only from local files: nothing is ever downloaded.
+states and a sentence vector); `load_vlm("vlm:DIR")` a VLMEmbedder (frames + instruction -> one LLM
+layer's token states, the `vlm` condition). All load only from local files: nothing is ever downloaded.
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ def quiet_loading():
 
 
 _LAZY = {"VisionEmbedder": "vision", "load_vision": "vision", "pool2x2": "vision",
-         "TextEmbedder": "text", "load_text": "text"}
+         "TextEmbedder": "text", "load_text": "text", "VLMEmbedder": "vlm", "load_vlm": "vlm"}
 
 
 def __getattr__(name: str):
@@ -42,4 +43,5 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["EmbedError", "VisionEmbedder", "TextEmbedder", "load_vision", "load_text", "pool2x2"]
+__all__ = ["EmbedError", "VisionEmbedder", "TextEmbedder", "VLMEmbedder", "load_vision", "load_text", "load_vlm",
+           "pool2x2"]

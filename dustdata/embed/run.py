@@ -7,6 +7,7 @@ A journal lists the finished shards, so an interrupted run resumes and ends byte
 uninterrupted one (batches never cross a shard, so a shard's bytes do not depend on where a run
 stopped). The manifest, written last, records the embedder's provenance, the cameras embedded,
 the target camera and the instruction table (`instructions.safetensors` + `instructions.json`).
+`dustdata.embed.parts` splits the same work over processes or machines (--part I/N, --finish, torchrun).
 """
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ log = logging.getLogger(__name__)
 INSTRUCTIONS = "instructions.safetensors"
 INSTRUCTION_INDEX = "instructions.json"
 EMB_SUFFIX = ".emb.npy"
+PARTS_DIR = ".parts"  # a split embed's per-part journals and records (dustdata.embed.parts)
 TEXT_BATCH = 256
 
 
@@ -57,13 +59,7 @@ def embed(dataset, out=None, embedder: str = "tiny", cameras: list[str] | None =
     returned); one embedded with another is refused unless `force`.
     """
     src = Path(dataset)
-    manifest = load_manifest(src)
-    cams = list(cameras) if cameras else list(manifest["cameras"])
-    for cam in cams:
-        if cam not in manifest["cameras"]:
-            raise EmbedError(f"{src}: no camera {cam!r} in this dataset (it has {', '.join(manifest['cameras'])})")
-    if batch_size < 1 or workers < 1:
-        raise EmbedError(f"--batch-size and --workers must be at least 1, got {batch_size} and {workers}")
+    manifest, cams = check_args(src, cameras, batch_size, workers)
     in_place = out is None or Path(out).resolve() == src.resolve()
     root = src if in_place else Path(out)
     if in_place:
@@ -73,22 +69,15 @@ def embed(dataset, out=None, embedder: str = "tiny", cameras: list[str] | None =
             raise EmbedError(f"{src}: shard {outside[0]} lies outside the dataset folder (a merged dataset "
                              f"referencing its parts); embed into a new folder with -o")
 
-    vision, text = load_vision(embedder, device), load_text(device)
-    record = json.loads(json.dumps({"name": vision.name, **vision.provenance(), "cameras": cams,
-                                    "target_camera": target_camera(manifest, cams), "text": text.provenance()}))
-    if manifest["embedder"] is not None and not force:
-        if provenance_of(manifest["embedder"]) == record:
-            log.info("%s: already embedded with %s; nothing to do", src, vision.name)
-            return manifest
-        raise EmbedError(f"{src}: already embedded with {_describe(manifest['embedder'])}; this run would use "
-                         f"{_describe(record)}; pass --force to replace the embeddings")
+    vision, text, record = load_embedders(manifest, cams, embedder, device)
+    if source_embedded(src, manifest, record, force):
+        return manifest
     if not in_place:
         done = _prepare_out(root, record, force)
         if done is not None:
             return done
 
-    settings = {"source": str(src.resolve()), "source_shards": [s["sha256"] for s in manifest["shards"]],
-                "embedder": record}
+    settings = settings_of(src, manifest, record)
     state = _load_journal(root, settings, force)
     todo = [(i, s, src / s["path"], root / (s["path"] if in_place else shard_name(i)))
             for i, s in enumerate(manifest["shards"]) if i >= len(state["shards"])]
@@ -104,6 +93,43 @@ def embed(dataset, out=None, embedder: str = "tiny", cameras: list[str] | None =
     write_manifest(root, new)
     (root / PROGRESS).unlink()
     return new
+
+
+def check_args(src: Path, cameras: list[str] | None, batch_size: int, workers: int) -> tuple[dict, list[str]]:
+    """The source's manifest and the cameras to embed, once the arguments are checked."""
+    manifest = load_manifest(src)
+    cams = list(cameras) if cameras else list(manifest["cameras"])
+    for cam in cams:
+        if cam not in manifest["cameras"]:
+            raise EmbedError(f"{src}: no camera {cam!r} in this dataset (it has {', '.join(manifest['cameras'])})")
+    if batch_size < 1 or workers < 1:
+        raise EmbedError(f"--batch-size and --workers must be at least 1, got {batch_size} and {workers}")
+    return manifest, cams
+
+
+def load_embedders(manifest: dict, cams: list[str], embedder: str, device: str) -> tuple:
+    """(vision, text, record): the encoders and the provenance record the manifest will hold."""
+    vision, text = load_vision(embedder, device), load_text(device)
+    record = json.loads(json.dumps({"name": vision.name, **vision.provenance(), "cameras": cams,
+                                    "target_camera": target_camera(manifest, cams), "text": text.provenance()}))
+    return vision, text, record
+
+
+def source_embedded(src: Path, manifest: dict, record: dict, force: bool) -> bool:
+    """True if the source is already embedded this very way; refuses another way unless `force`."""
+    if manifest["embedder"] is None or force:
+        return False
+    if provenance_of(manifest["embedder"]) == record:
+        log.info("%s: already embedded with %s; nothing to do", src, record["name"])
+        return True
+    raise EmbedError(f"{src}: already embedded with {_describe(manifest['embedder'])}; this run would use "
+                     f"{_describe(record)}; pass --force to replace the embeddings")
+
+
+def settings_of(src: Path, manifest: dict, record: dict) -> dict:
+    """What a journal must match to be resumed: the source, its shards' hashes and the embedder."""
+    return {"source": str(src.resolve()), "source_shards": [s["sha256"] for s in manifest["shards"]],
+            "embedder": record}
 
 
 def _describe(record: dict) -> str:
@@ -123,6 +149,9 @@ def _prepare_out(root: Path, record: dict, force: bool) -> dict | None:
         if not force:
             raise EmbedError(f"{root}: already holds a dataset; choose a new folder or pass --force to replace it")
         shutil.rmtree(root)
+    elif (root / PARTS_DIR).is_dir():
+        raise EmbedError(f"{root}: holds the parts of a split embed (--part I/N); finish it with --finish, "
+                         f"or choose another folder")
     elif root.is_dir() and any(root.iterdir()) and not (root / PROGRESS).is_file():
         # Never delete what we did not write, --force or not.
         raise EmbedError(f"{root}: folder is not empty and holds no dataset; choose an empty or new folder")
@@ -130,8 +159,11 @@ def _prepare_out(root: Path, record: dict, force: bool) -> dict | None:
     return None
 
 
-def _load_journal(root: Path, settings: dict, force: bool) -> dict:
-    journal = root / PROGRESS
+def _load_journal(root: Path, settings: dict, force: bool, journal: Path | None = None,
+                  tmps: list[Path] | None = None) -> dict:
+    """The journal (default root/PROGRESS) to resume from, or a new one; the `tmps` (default: every
+    `shards/*.tmp`) an interrupted writer left are removed. A part passes its own journal and tmps."""
+    journal = root / PROGRESS if journal is None else journal
     state = json.loads(journal.read_text()) if journal.is_file() else None
     if state is not None and state.get("settings") != settings:
         if not force:
@@ -147,8 +179,8 @@ def _load_journal(root: Path, settings: dict, force: bool) -> dict:
                                  f"pass --force to start over")
     state = state or {"settings": settings, "shards": [], "instructions": []}
     write_atomic(journal, json_bytes(state))  # from here on a re-run resumes
-    for tmp in (root / SHARD_DIR).glob("*" + TMP_SUFFIX):
-        tmp.unlink()
+    for tmp in (root / SHARD_DIR).glob("*" + TMP_SUFFIX) if tmps is None else tmps:
+        tmp.unlink(missing_ok=True)
     return state
 
 
@@ -197,7 +229,7 @@ def _jobs(todo: list, cams: list[str], batch_size: int, pool: ThreadPoolExecutor
 
 
 def _embed_shards(todo: list, state: dict, root: Path, vision, cams: list[str], batch_size: int, workers: int,
-                  bar) -> None:
+                  bar, journal: Path | None = None) -> None:
     """Decode (pool threads), encode (this thread) and write (one writer thread) at the same time."""
     import torch
 
@@ -220,7 +252,7 @@ def _embed_shards(todo: list, state: dict, root: Path, vision, cams: list[str], 
         pooled.update({c: [] for c in cams})
         if written[0] is not None:
             written[0].result()  # one shard in the writer at a time: its errors surface here
-        written[0] = writer.submit(_finish_shard, what, payload, embs, cams, state, root)
+        written[0] = writer.submit(_finish_shard, what, payload, embs, cams, state, root, journal)
 
     try:
         with torch.inference_mode():
@@ -241,14 +273,15 @@ def _embed_shards(todo: list, state: dict, root: Path, vision, cams: list[str], 
         writer.shutdown(wait=True)
 
 
-def _finish_shard(job, samples: list, embs: dict, cams: list[str], state: dict, root: Path) -> None:
+def _finish_shard(job, samples: list, embs: dict, cams: list[str], state: dict, root: Path,
+                  journal: Path | None = None) -> None:
     """Write one shard, then record it in the journal (in the writer thread, shards in order)."""
     _, entry, _, final = job
     sha, size = _write_shard(final, samples, embs, cams)
     state["shards"].append(dict(entry, path=str(final.relative_to(root)), sha256=sha, bytes=size))
     texts = {m["instruction.txt"].decode("utf-8", "replace") for _, m in samples if "instruction.txt" in m}
     state["instructions"] = sorted(set(state["instructions"]) | texts)
-    write_atomic(root / PROGRESS, json_bytes(state))
+    write_atomic(root / PROGRESS if journal is None else journal, json_bytes(state))
 
 
 def _write_shard(final: Path, samples: Samples, embs: dict[str, np.ndarray], cams: list[str]) -> tuple[str, int]:
