@@ -12,8 +12,8 @@ Checks, each timed on its own and recorded even when another fails (its error is
   latency   the paper preset's 4-step action sample at batch 1, eager and compiled (goal <= 15 ms on an
             H100; GR00T N1.5's action head: 4 x 6.18 ms).
   ddp       one DistributedDataParallel train step over a 1-process nccl group (gloo on CPU).
-  vlm       the VLM condition's forward (dustdata/embed/vlm.py) over two frames and an instruction, at a
-            small random config of a real VLM architecture: conditions/s.
+  vlm       the VLM condition's forward (dustdata/embed/vlm.py: Idefics3, SmolVLM's architecture, random
+            weights, ~0.4 B parameters) over two frames and an instruction: conditions/s.
 Nothing is downloaded: every model is built from a config with random weights.
 """
 from __future__ import annotations
@@ -46,10 +46,12 @@ MARK_BEGIN, MARK_END = "<!-- gpu_check:begin -->", "<!-- gpu_check:end -->"
 SIZES = {   # what each check builds: the paper's sizes, and tiny ones for CPU tests
     "full": {"preset": "paper", "cond_tokens": 96, "train_batch": 16, "embed_batch": 32, "reps": 10,
              "tower": dict(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27, num_attention_heads=16,
-                           image_size=384, patch_size=14)},
+                           image_size=384, patch_size=14),
+             "vlm": dict(text_width=1024, text_layers=16, vision_width=768, vision_layers=12, image_size=384, patch=16)},
     "tiny": {"preset": "tiny", "cond_tokens": 8, "train_batch": 4, "embed_batch": 4, "reps": 3,
              "tower": dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
-                           image_size=32, patch_size=8)},
+                           image_size=32, patch_size=8),
+             "vlm": {}},
 }
 
 
@@ -117,7 +119,7 @@ def _train_step(loss_module, opt, batch, device):
     total.backward()
     opt.step()
     opt.zero_grad(set_to_none=True)
-    return total
+    return total.detach()
 
 
 def check_train(size: dict, device: torch.device, clock: Clock) -> dict:
@@ -203,21 +205,22 @@ def check_ddp(size: dict, device: torch.device, clock: Clock) -> dict:
 
 
 def check_vlm(size: dict, device: torch.device, clock: Clock) -> dict:
-    from dustdata.embed import vlm
+    sys.path.insert(0, str(REPO / "tests"))
+    from vlm_models import save_tiny_vlm   # random weights, built offline
+
+    from dustdata.embed.vlm import load_vlm
 
     with tempfile.TemporaryDirectory() as tmp:
-        folder = vlm.random_checkpoint(Path(tmp) / "vlm", tiny=size["preset"] != "paper")
-        model = vlm.load_vlm(str(folder), device=str(device))
+        folder = save_tiny_vlm(Path(tmp) / "idefics3", "idefics3", **size["vlm"])
+        model = load_vlm(f"vlm:{folder}", device=str(device), batch_size=size["embed_batch"])
         rng = torch.Generator().manual_seed(0)
         side = (torch.rand(96, 96, 3, generator=rng) * 255).to(torch.uint8).numpy()
-        frames = {"side": side, "wrist": side[::-1].copy()}
-
-        def forward():
-            with autocast(device):
-                model.condition([frames], ["put the red cube in the bowl"])
-        ms = clock.median_ms(forward, size["reps"])
-        return {"architecture": model.provenance().get("architecture"), "ms_per_condition": ms,
-                "conditions_per_s": 1e3 / ms, "dim": model.dim}
+        obs = [([side, side[::-1].copy()], "put the red cube in the bowl")] * size["embed_batch"]
+        tokens = model.embed(obs[:1])["tokens"].shape[1]
+        ms = clock.median_ms(lambda: model.embed(obs), size["reps"])
+        return {"architecture": model.architecture, "params": sum(p.numel() for p in model.model.parameters()),
+                "layer": model.layer, "dim": model.dim, "tokens": int(tokens), "batch": len(obs),
+                "ms_per_batch": ms, "conditions_per_s": len(obs) / (ms / 1e3)}
 
 
 CHECKS = {"embed": check_embed, "train": check_train, "latency": check_latency, "ddp": check_ddp, "vlm": check_vlm}
@@ -252,7 +255,9 @@ def lines(result: dict) -> list[str]:
     if ok("ddp"):
         out.append(f"  - DDP ({r['ddp']['backend']}, world 1): {r['ddp']['ms']:.1f} ms per step, ok = {r['ddp']['ok']}")
     if ok("vlm"):
-        out.append(f"  - VLM condition ({r['vlm']['architecture']}): {r['vlm']['conditions_per_s']:.1f} conditions/s")
+        v = r["vlm"]
+        out.append(f"  - VLM condition ({v['architecture']}, random {v['params'] / 1e6:.0f} M params, layer {v['layer']}, "
+                   f"{v['tokens']} tokens of {v['dim']}): {v['conditions_per_s']:.1f} conditions/s at batch {v['batch']}")
     for name, v in r.items():
         if "error" in v:
             out.append(f"  - {name}: **failed**: {v['error']}")
