@@ -584,6 +584,7 @@ def main() -> int:
                    f"`dust` on vision, each alone ({', '.join(v for v in VARIANTS if v != 'base')})")
     p.add_argument("--budget-steps", type=int, default=3500,
                    help="stage `budget`: the steps of 30 minutes of training on this machine (default %(default)s)")
+    p.add_argument("--conditions", default="privileged,vision", help="stage `budget`: which conditions, in order")
     p.add_argument("--report-only", action="store_true")
     args = p.parse_args()
     seeds = list(range(args.seeds))
@@ -620,7 +621,7 @@ def main() -> int:
                 open_loop(args.out, run, tower_data(args.out, d, VARIANTS[variant][0])["robot_heldout"])
                 report(args.out, args, seeds)
         if "budget" in stages:   # privileged first: its ceiling says what the vision run can reach
-            for cond in ("privileged", "vision"):
+            for cond in args.conditions.split(","):
                 for model in args.models.split(","):
                     run = train(args.out, d, model, cond, 0, args.budget_steps, "budget")
                     for weights in ("ema", "raw"):
