@@ -230,10 +230,13 @@ class Trainer:
         self.sched.step()
         self.opt.zero_grad(set_to_none=True)
         if self.ema is not None:
+            # warmed up as tf.train.ExponentialMovingAverage: early on the average forgets the random
+            # initialization quickly (0.999 alone would still hold 22% of it after 1500 steps)
+            decay = min(cfg.ema, (1 + self.step) / (10 + self.step))
             with torch.no_grad():
                 for k, v in self.model.state_dict().items():
                     if v.dtype.is_floating_point:
-                        self.ema[k].lerp_(v, 1 - cfg.ema)
+                        self.ema[k].lerp_(v, 1 - decay)
                     else:
                         self.ema[k].copy_(v)
         self.step += 1

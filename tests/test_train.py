@@ -190,3 +190,18 @@ def test_the_loader_workers_end_with_fit(data, tmp_path):
     trainer = Trainer(config(tmp_path, [data.franka], steps=3, num_workers=2))
     trainer.fit()
     assert set(multiprocessing.active_children()) <= before   # while the trainer is still referenced
+
+
+def test_the_ema_forgets_the_initialization_at_the_warmed_up_rate(data, tmp_path):
+    trainer = Trainer(config(tmp_path, [data.franka], ema=0.999, steps=3))
+    init = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    it = iter(trainer.loader)
+    trainer.train_step(it)   # step 0: decay min(0.999, 1/10) = 0.1, so the average is mostly the new weights
+    for k, v in trainer.model.state_dict().items():
+        if v.dtype.is_floating_point:
+            torch.testing.assert_close(trainer.ema[k], 0.1 * init[k] + 0.9 * v)
+    before = {k: v.clone() for k, v in trainer.ema.items()}
+    trainer.train_step(it)   # step 1: 2/11
+    for k, v in trainer.model.state_dict().items():
+        if v.dtype.is_floating_point:
+            torch.testing.assert_close(trainer.ema[k], 2 / 11 * before[k] + 9 / 11 * v)
