@@ -171,8 +171,9 @@ def torchrun(args, cwd, timeout=300):
 def test_torchrun_ranks_take_the_parts_and_rank_0_finishes(ds, tmp_path, whole):
     out = tmp_path / "ranks"
     proc = torchrun([ds, "-o", out], tmp_path)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "part 1/2: 3 shards" in proc.stdout and "21 samples x 2 cameras embedded" in proc.stdout
+    said = proc.stdout + proc.stderr   # the ranks' lines, as torchrun relays them
+    assert proc.returncode == 0, said[-3000:]
+    assert "part 1/2: 3 shards" in said and "21 samples x 2 cameras embedded" in said, said[-3000:]
     assert files_of(out) == whole
 
 
