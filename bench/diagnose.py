@@ -540,7 +540,8 @@ def report(out: Path, args, seeds: list[int]) -> str:
     if budget:
         lines += [f"## 6. The 30-minute budget ({args.budget_steps} steps, seed 0)", "",
                   f"The same recipe as section 2 trained for {args.budget_steps} steps (the issue's 30 minutes of these "
-                  "2 cores), cosine over the real step count, keeping an EMA of the weights (decay 0.999); one run "
+                  "2 cores), cosine over the real step count, keeping an EMA of the weights (decay 0.999 from step 0: "
+                  "these runs predate the trainer's EMA warm-up); one run "
                   "each, evaluated with its raw and with its EMA weights.", "",
                   "| model | condition | weights | " + " | ".join(TASKS) + " | " + " | ".join(CATEGORIES)
                   + " | overall | train action loss (last 20%) | train wall (s) |",
