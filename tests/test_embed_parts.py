@@ -26,6 +26,21 @@ def whole(ds, tmp_path):
     return files_of(tmp_path / "whole")
 
 
+@pytest.fixture
+def whole_one_thread(ds, tmp_path):
+    """The single-process embed at one torch thread, as torchrun gives each rank: a float reduction's bits
+    (the text model's) depend on the thread count, so byte-identity holds between runs with the same one."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        embed(ds, tmp_path / "whole1")
+    finally:
+        torch.set_num_threads(threads)
+    return files_of(tmp_path / "whole1")
+
+
 def run_cli(args, capsys):
     rc = cli.main([str(a) for a in args])
     out = capsys.readouterr()
@@ -168,13 +183,13 @@ def torchrun(args, cwd, timeout=300):
                           cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
 
 
-def test_torchrun_ranks_take_the_parts_and_rank_0_finishes(ds, tmp_path, whole):
+def test_torchrun_ranks_take_the_parts_and_rank_0_finishes(ds, tmp_path, whole_one_thread):
     out = tmp_path / "ranks"
     proc = torchrun([ds, "-o", out], tmp_path)
     said = proc.stdout + proc.stderr   # the ranks' lines, as torchrun relays them
     assert proc.returncode == 0, said[-3000:]
     assert "part 1/2: 3 shards" in said and "21 samples x 2 cameras embedded" in said, said[-3000:]
-    assert files_of(out) == whole
+    assert files_of(out) == whole_one_thread
 
 
 def test_torchrun_a_failed_part_stops_every_rank_with_its_error(ds, tmp_path):
