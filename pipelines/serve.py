@@ -46,7 +46,7 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import msgpack
@@ -123,8 +123,6 @@ class Request:
     obs: dict                  # validated: images, state, prompt, embodiment, scene
     generator: object          # the connection's torch.Generator
     future: asyncio.Future
-    loop: asyncio.AbstractEventLoop
-    received: float = field(default_factory=time.perf_counter)
 
 
 class Served:
@@ -334,8 +332,7 @@ class PolicyServer:
             obs = unpackb(message)
             if isinstance(obs, dict) and "__ctrl__" in obs:
                 return self._control(obs, gen)
-            request = Request(self.served.validate(obs), gen, asyncio.get_running_loop().create_future(),
-                              asyncio.get_running_loop())
+            request = Request(self.served.validate(obs), gen, asyncio.get_running_loop().create_future())
             await self.queue.put(request)
             result, ms = await request.future
             if isinstance(result, Exception):
