@@ -63,7 +63,21 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "budget": ("tiny", {"ema": 0.999}),
             # chunks relative to the state they start from (a TCP target as an offset from the TCP): what the
             # wrist camera shows directly, instead of an absolute position to read off the side camera
-            "relative": ("tiny", {"action_frame": "relative"})}
+            "relative": ("tiny", {"action_frame": "relative"}),
+            # the condition's frames through a keypoint conv encoder trained with the head (spatial softmax,
+            # random shifts), not the frozen tower's tokens; the world-model target stays the frozen `tiny` tokens
+            "learned": ("tiny", {"frames": "learned"}),
+            # ... with the encoder FiLM'd by the instruction (RT-1, BC-Z): the keypoints can follow the named object
+            "learned_film": ("tiny", {"frames": "learned", "frame_film": True}),
+            # ... with an auxiliary MSE regression of the chunk from the keypoints (robomimic's BC head), weight 1:
+            # the flow loss alone left the encoder unused (held-out MSE the same with another sample's frames)
+            "learned_aux": ("tiny", {"frames": "learned", "arch": {"frame_aux": 1.0}}),
+            # stage `budget` with the learned frame encoder and its auxiliary head (`learned_aux`; vision only:
+            # the privileged condition has no frames)
+            "budget_learned": ("tiny", {"ema": 0.999, "frames": "learned", "arch": {"frame_aux": 1.0}}),
+            # ... the base recipe on 4x the layouts (100 demos per task) for the whole budget
+            "budget_demos100": ("tiny", {"ema": 0.999, "demos": 100})}
+BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100")
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -388,7 +402,9 @@ def probes(out: Path, d: dict[str, Path], tower: str = "tiny") -> dict:
 # -------------------------------------------------------------------------------------- open loop
 
 def open_loop(out: Path, run: Path, held_out: Path, batches: int = 30) -> float:
-    """Mean squared error of 4-step sampled chunks vs the recorded ones on held-out demos (normalized)."""
+    """Mean squared error of 4-step sampled chunks vs the recorded ones on held-out demos (normalized); beside it
+    (`mse_rolled`) the same with every sample's frames (its frame tokens, or its pixels for a learned encoder;
+    for a privileged run its whole scene) taken from the next sample of the batch: how much the policy reads them."""
     import torch
 
     from pipelines import checkpoint
@@ -398,24 +414,35 @@ def open_loop(out: Path, run: Path, held_out: Path, batches: int = 30) -> float:
     from pipelines.train import mixture_spec
 
     path = out / "diagnose" / f"openloop-{run.name}.json"
-    if path.exists():
+    if path.exists() and "mse_rolled" in json.loads(path.read_text()):
         return json.loads(path.read_text())["mse"]
     cfg = TrainConfig(**{k: v for k, v in json.loads((run / "run.json").read_text())["config"].items()})
+    cfg.frame_shift = 0   # held-out frames as the policy sees them, not augmented
     if cfg.action_frame == "relative":
         ensure_relative_stats(held_out)
     spec = mixture_spec(cfg, [{"path": str(held_out)}])
+    lay = spec.layout
+    rows = lay.tokens if lay.scene is not None else len(lay.cameras) * lay.frame_tokens
     model = Policy.load(run).model
-    g = torch.Generator().manual_seed(0)
-    err, count = 0.0, 0
+    sums = {"mse": [0.0, 0], "mse_rolled": [0.0, 0]}
     with torch.no_grad():
         for _, batch in zip(range(batches), make_loader(spec, 32, num_workers=0, seed=3)):
-            a = model.sample(batch, steps=4, generator=g)["action"]
-            m = batch["action_mask"]
-            err += float(((a - batch["action"]) ** 2)[m].sum())
-            count += int(m.sum())
+            for name in sums:
+                b = dict(batch)
+                if name == "mse_rolled":
+                    if "pixels" in b:
+                        b["pixels"] = b["pixels"].roll(1, 0)
+                    else:
+                        for key in ("cond", "cond_mask"):
+                            b[key] = torch.cat([b[key][:, :rows].roll(1, 0), b[key][:, rows:]], 1)
+                a = model.sample(b, steps=4, generator=torch.Generator().manual_seed(0))["action"]
+                m = b["action_mask"]
+                sums[name][0] += float(((a - b["action"]) ** 2)[m].sum())
+                sums[name][1] += int(m.sum())
+    got = {k: v[0] / v[1] for k, v in sums.items()}
     save(path, {"run": str(run), "held_out": str(held_out), "checkpoint": str(checkpoint.resolve(run)),
-                "mse": err / count, "values": count})
-    return err / count
+                **got, "values": sums["mse"][1]})
+    return got["mse"]
 
 
 # ----------------------------------------------------------------------------------------- report
@@ -473,7 +500,9 @@ def report(out: Path, args, seeds: list[int]) -> str:
         for (model, cond, seed), row in sorted(evals.items()):
             run = run_dir(out, model, cond, seed)
             ol = diag / f"openloop-{run.name}.json"
-            mse = f"{json.loads(ol.read_text())['mse']:.4f}" if ol.exists() else ""
+            olj = json.loads(ol.read_text()) if ol.exists() else {}
+            mse = f"{olj['mse']:.4f}" if olj else ""
+            rolled = f"{olj['mse_rolled']:.4f}" if "mse_rolled" in olj else ""
             lines.append(f"| {model} | {cond} | {seed} | " + " | ".join(pct(row["tasks"][t]) for t in TASKS) + " | "
                          + " | ".join(pct(row["categories"][c]) for c in cats) + f" | {pct(row['overall'])} | "
                          f"{train_loss(run):.4f} | {mse} |")
@@ -510,17 +539,21 @@ def report(out: Path, args, seeds: list[int]) -> str:
     if len(changes) > 1 and "base" in changes:
         base = changes["base"]["overall"]["rate"]
         lines += ["## 4. Changes, each alone (`dust`, vision condition, seed 0)", "",
+                  "Held-out action MSE beside the same with each sample's frames taken from another sample "
+                  "(`rolled`): equal MSEs mean the policy does not read its frames.", "",
                   "| change | tower | config | " + " | ".join(CATEGORIES) + " | overall | vs base (points) | "
-                  "held-out action MSE | train wall (s) |", "|---|---|---|" + "---|" * (len(CATEGORIES) + 4)]
+                  "held-out action MSE | rolled | train wall (s) |", "|---|---|---|" + "---|" * (len(CATEGORIES) + 5)]
         for v, row in changes.items():
             run = run_dir(out, "dust", "vision", 0, v)
             ol = diag / f"openloop-{run.name}.json"
-            mse = f"{json.loads(ol.read_text())['mse']:.4f}" if ol.exists() else ""
+            olj = json.loads(ol.read_text()) if ol.exists() else {}
+            mse = f"{olj['mse']:.4f}" if olj else ""
+            rolled = f"{olj['mse_rolled']:.4f}" if "mse_rolled" in olj else ""
             wall = (run / "wall_s.txt").read_text().strip() if (run / "wall_s.txt").exists() else ""
             tower, change = VARIANTS[v]
             lines.append(f"| {v} | {tower} | {json.dumps(change) if change else '(reproduction)'} | "
                          + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} | "
-                         f"{100 * (row['overall']['rate'] - base):+.0f} | {mse} | {wall} |")
+                         f"{100 * (row['overall']['rate'] - base):+.0f} | {mse} | {rolled} | {wall} |")
         lines.append("")
     hz = {(cond, h): json.loads(res.read_text())["settings"][0] for cond in CONDITIONS for h in HORIZONS
           if (res := out / "eval" / run_dir(out, "dust", cond, 0).name / f"h{h}" / "results.json").exists()}
@@ -534,29 +567,38 @@ def report(out: Path, args, seeds: list[int]) -> str:
                 lines.append(f"| {cond} | {h} | " + " | ".join(pct(row["categories"][c]) for c in CATEGORIES)
                              + f" | {pct(row['overall'])} | {row['act_calls']} |")
         lines.append("")
-    budget = {(m, c, w): (run, json.loads(res.read_text())["settings"][0]) for m in MODELS for c in CONDITIONS
-              for w in ("raw", "ema") if (res := out / "eval" / (run := run_dir(out, m, c, 0, "budget")).name / w
-                                          / "results.json").exists()}
+    budget = {(m, c, v, w): (run, json.loads(res.read_text())["settings"][0]) for v in BUDGET_VARIANTS
+              for m in MODELS for c in CONDITIONS for w in ("raw", "ema")
+              if (res := out / "eval" / (run := run_dir(out, m, c, 0, v)).name / w / "results.json").exists()}
     if budget:
-        lines += [f"## 6. The 30-minute budget ({args.budget_steps} steps, seed 0)", "",
-                  f"The same recipe as section 2 trained for {args.budget_steps} steps (the issue's 30 minutes of these "
-                  "2 cores), cosine over the real step count, keeping an EMA of the weights (decay 0.999 from step 0: "
-                  "these runs predate the trainer's EMA warm-up); one run "
-                  "each, evaluated with its raw and with its EMA weights.", "",
-                  "| model | condition | weights | " + " | ".join(TASKS) + " | " + " | ".join(CATEGORIES)
+        lines += ["## 6. The 30-minute budget (seed 0)", "",
+                  "The same recipe as section 2 trained for the steps that fit the issue's 30 minutes of these "
+                  "2 cores (the `steps` column: fewer where a step costs more), cosine over the real step count, keeping an EMA of the weights (decay 0.999 from step 0: "
+                  "the two `budget` runs (25 demos, frozen frames) predate the trainer's EMA warm-up, the later ones "
+                  "have it); one run "
+                  "each, evaluated with its raw and with its EMA weights. frames: the condition's frame tokens, "
+                  "`frozen` (the `tiny` tower's) or `learned` (the keypoint encoder trained with the head, "
+                  "`frames = \"learned\"`).", "",
+                  "| model | condition | frames | steps | weights | " + " | ".join(TASKS) + " | " + " | ".join(CATEGORIES)
                   + " | overall | train action loss (last 20%) | train wall (s) |",
-                  "|---|---|---|" + "---|" * (len(TASKS) + len(CATEGORIES) + 3)]
-        for (m, c, w), (run, row) in budget.items():
+                  "|---|---|---|---|---|" + "---|" * (len(TASKS) + len(CATEGORIES) + 3)]
+        for (m, c, v, w), (run, row) in budget.items():
             wall = (run / "wall_s.txt").read_text().strip() if (run / "wall_s.txt").exists() else ""
-            lines.append(f"| {m} | {c} | {w} | " + " | ".join(pct(row["tasks"][t]) for t in TASKS) + " | "
+            frames = "" if c == "privileged" else ("learned" if v == "budget_learned" else "frozen")
+            frames += " (100 demos per task)" if v == "budget_demos100" else ""
+            steps = json.loads((run / "summary.json").read_text())["steps"]
+            lines.append(f"| {m} | {c} | {frames} | {steps} | {w} | " + " | ".join(pct(row["tasks"][t]) for t in TASKS) + " | "
                          + " | ".join(pct(row["categories"][x]) for x in CATEGORIES) + f" | {pct(row['overall'])} | "
                          f"{train_loss(run):.4f} | {wall} |")
         for m in MODELS:
-            for w in ("raw", "ema"):
-                v, p = budget.get((m, "vision", w)), budget.get((m, "privileged", w))
-                if v and p and p[1]["overall"]["rate"] > 0:
-                    lines.append(f"- {m}, {w} weights: vision / privileged overall success = "
-                                 f"{v[1]['overall']['rate'] / p[1]['overall']['rate']:.2f} (target >= 0.8)")
+            for bv in BUDGET_VARIANTS:
+                for w in ("raw", "ema"):
+                    v, p = budget.get((m, "vision", bv, w)), budget.get((m, "privileged", "budget", w))
+                    if v and p and p[1]["overall"]["rate"] > 0:
+                        frames = {"budget": "frozen", "budget_learned": "learned",
+                                  "budget_demos100": "frozen, 100 demos per task"}[bv]
+                        lines.append(f"- {m}, {frames} frames, {w} weights: vision / privileged overall success = "
+                                     f"{v[1]['overall']['rate'] / p[1]['overall']['rate']:.2f} (target >= 0.8)")
         lines.append("")
     notes = REPO / "bench" / "diagnosis_notes.md"
     if notes.exists():
@@ -586,6 +628,8 @@ def main() -> int:
     p.add_argument("--budget-steps", type=int, default=3500,
                    help="stage `budget`: the steps of 30 minutes of training on this machine (default %(default)s)")
     p.add_argument("--conditions", default="privileged,vision", help="stage `budget`: which conditions, in order")
+    p.add_argument("--budget-variants", default="budget", help=f"stage `budget`: which recipes ({', '.join(BUDGET_VARIANTS)}; "
+                   "all but `budget` on the vision condition only)")
     p.add_argument("--report-only", action="store_true")
     args = p.parse_args()
     seeds = list(range(args.seeds))
@@ -622,12 +666,15 @@ def main() -> int:
                 open_loop(args.out, run, tower_data(args.out, d, VARIANTS[variant][0])["robot_heldout"])
                 report(args.out, args, seeds)
         if "budget" in stages:   # privileged first: its ceiling says what the vision run can reach
-            for cond in args.conditions.split(","):
-                for model in args.models.split(","):
-                    run = train(args.out, d, model, cond, 0, args.budget_steps, "budget")
-                    for weights in ("ema", "raw"):
-                        closed_loop(args.out, run, args.episodes, weights=weights)
-                        report(args.out, args, seeds)
+            for variant in args.budget_variants.split(","):
+                for cond in args.conditions.split(","):
+                    if variant != "budget" and cond == "privileged":
+                        continue
+                    for model in args.models.split(","):
+                        run = train(args.out, d, model, cond, 0, args.budget_steps, variant)
+                        for weights in ("ema", "raw"):
+                            closed_loop(args.out, run, args.episodes, weights=weights)
+                            report(args.out, args, seeds)
     print(report(args.out, args, seeds))
     return 0
 

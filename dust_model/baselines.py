@@ -46,7 +46,7 @@ class GrootDiT(nn.Module):
 
     def velocity(self, batch: dict, actions: torch.Tensor, tau_a: torch.Tensor):
         enc, emb, mask, nf = self.enc, batch["embodiment"], batch["cond_mask"], self.cfg.future_tokens
-        cond = enc.cond(batch["cond"], mask)
+        cond = enc.condition(batch)
         t = enc.t_action(tau_a)
         a = enc.action_tokens(batch["state"], batch["state_mask"], actions, tau_a, emb)
         x = torch.cat([a[:, :1], self.future_tokens.expand(a.shape[0], -1, -1), a[:, 1:]], 1)
@@ -61,12 +61,12 @@ class GrootDiT(nn.Module):
         self.enc.check(batch["embodiment"])
         l_a, aligned = flow.action_loss(self, batch, self.cfg.beta_s, generator)
         if not self.align:
-            return l_a, {"action": l_a.detach()}
+            return self.enc.with_aux(l_a, {"action": l_a.detach()})
         target = F.adaptive_avg_pool1d(batch["future"].float().transpose(1, 2), self.cfg.future_tokens).transpose(1, 2)
         cos = F.cosine_similarity(aligned.float(), target, dim=-1).mean(-1)
         keep = batch["future_mask"].float()
         l_align = ((1 - cos) * keep).sum() / keep.sum().clamp(min=1)
-        return l_a + self.cfg.lambda_align * l_align, {"action": l_a.detach(), "align": l_align.detach()}
+        return self.enc.with_aux(l_a + self.cfg.lambda_align * l_align, {"action": l_a.detach(), "align": l_align.detach()})
 
     def sample(self, batch: dict, steps: int = 4, q: int = 1, mode: str = "joint",
                generator: torch.Generator | None = None) -> dict:
@@ -87,7 +87,7 @@ class DiTDecoupled(nn.Module):
 
     def velocity(self, batch: dict, actions, tau_a, future, tau_o):
         enc, emb, mask = self.enc, batch["embodiment"], batch["cond_mask"]
-        cond = enc.cond(batch["cond"], mask)
+        cond = enc.condition(batch)
         a = enc.action_tokens(batch["state"], batch["state_mask"], actions, tau_a, emb)
         o = enc.vision(future)
         n_a = a.shape[1]
@@ -101,7 +101,7 @@ class DiTDecoupled(nn.Module):
 
     def loss(self, batch: dict, generator: torch.Generator | None = None):
         self.enc.check(batch["embodiment"])
-        return flow.dual_loss(self, batch, False, self.cfg.lambda_wm, self.cfg.beta_s, generator)
+        return self.enc.with_aux(*flow.dual_loss(self, batch, False, self.cfg.lambda_wm, self.cfg.beta_s, generator))
 
     def sample(self, batch: dict, steps: int = 4, q: int = 1, mode: str = "joint",
                generator: torch.Generator | None = None) -> dict:

@@ -33,6 +33,13 @@ class DustConfig:
     vision_tokens: int = 16        # N_v, a square grid
     vision_dim: int = 64           # D_v
     cond_dim: int = 64             # D_c
+    # a frame encoder trained with the head (0 cameras: none; the condition's frame tokens are frozen)
+    frame_cameras: int = 0         # cameras it encodes, in the condition layout's order
+    frame_size: int = 64           # S: frames arrive as uint8 [S, S, 3]
+    keypoints: int = 16            # spatial-softmax keypoints per camera: the condition rows it writes
+    frame_width: int = 32          # channels of its conv stack
+    frame_film: bool = False       # FiLM its conv blocks by the instruction (the mean of its text tokens), as RT-1
+    frame_aux: float = 0.0         # weight of an auxiliary MSE regression of the chunk from its keypoints (0: none)
     # objective
     lambda_wm: float = 1.0
     lambda_align: float = 0.2      # FLARE's alignment weight

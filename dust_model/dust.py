@@ -33,7 +33,7 @@ class DUST(nn.Module):
     def velocity(self, batch: dict, actions: torch.Tensor, tau_a: torch.Tensor, future: torch.Tensor,
                  tau_o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         enc, emb, mask = self.enc, batch["embodiment"], batch["cond_mask"]
-        cond = enc.cond(batch["cond"], mask)
+        cond = enc.condition(batch)
         ta, to = enc.t_action(tau_a), enc.t_vision(tau_o)   # each stream's own timestep embedding
         a = enc.action_tokens(batch["state"], batch["state_mask"], actions, tau_a, emb)
         o = enc.vision(future)
@@ -48,7 +48,8 @@ class DUST(nn.Module):
 
     def loss(self, batch: dict, generator: torch.Generator | None = None):
         self.enc.check(batch["embodiment"])
-        return flow.dual_loss(self, batch, self.joint_tau, self.cfg.lambda_wm, self.cfg.beta_s, generator)
+        return self.enc.with_aux(*flow.dual_loss(self, batch, self.joint_tau, self.cfg.lambda_wm, self.cfg.beta_s,
+                                                 generator))
 
     def sample(self, batch: dict, steps: int = 4, q: int = 1, mode: str = "joint",
                generator: torch.Generator | None = None) -> dict:

@@ -7,6 +7,8 @@ sin-cos positions over the token grid and come out of a 2-layer ReLU MLP (paper,
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -49,6 +51,92 @@ class VisionDecoder(nn.Sequential):
         super().__init__(nn.Linear(cfg.width, cfg.width), nn.ReLU(), nn.Linear(cfg.width, cfg.vision_dim))
 
 
+class PixelEncoder(nn.Module):
+    """A frame encoder trained with the head: a small conv stack (stride 4 overall, GroupNorm, ReLU) per frame,
+    then a spatial softmax (robomimic's, after Levine et al. 2016) giving `keypoints` expected image
+    positions per camera, each with the feature map's average under its own attention.
+
+    uint8 [B, n_cams, S, S, 3] -> [B, n_cams * keypoints, cond_dim]: token (camera c, keypoint j) is a Linear
+    of (x, y, feature) plus a learned embedding of (c, j). The weights are shared by the cameras; which
+    camera a token comes from is in its embedding (and in the condition's per-source channel).
+    With `frame_film` each conv block's normalized output is scaled and shifted by a Linear of the instruction
+    vector (FiLM, as RT-1 and BC-Z condition their image encoders on the task), zero-initialized so the
+    encoder starts unconditioned: the keypoints can follow the object the instruction names.
+    """
+
+    def __init__(self, cfg: DustConfig):
+        super().__init__()
+        w, k = cfg.frame_width, cfg.keypoints
+        g = math.gcd(8, w)
+        self.cameras, self.keypoints, self.size = cfg.frame_cameras, k, cfg.frame_size
+        self.conv = nn.Sequential(
+            nn.Conv2d(3, w // 2, 5, stride=2, padding=2), nn.GroupNorm(math.gcd(8, w // 2), w // 2), nn.ReLU(),
+            nn.Conv2d(w // 2, w, 3, padding=1), nn.GroupNorm(g, w), nn.ReLU(),
+            nn.Conv2d(w, w, 3, stride=2, padding=1), nn.GroupNorm(g, w), nn.ReLU(),
+            nn.Conv2d(w, w, 3, padding=1))
+        self.text = (cfg.vision_dim, cfg.cond_dim - cfg.frame_cameras - 1)   # the text channels of Phi_t
+        self.film = None
+        if cfg.frame_film:
+            if self.text[1] <= self.text[0]:
+                raise ValueError(f"frame_film needs text channels in the condition (cond_dim {cfg.cond_dim}, "
+                                 f"vision_dim {cfg.vision_dim}, {cfg.frame_cameras} cameras)")
+            widths = [m.num_channels for m in self.conv if isinstance(m, nn.GroupNorm)]
+            self.film = nn.ModuleList(nn.Linear(self.text[1] - self.text[0], 2 * c) for c in widths)
+            for lin in self.film:
+                nn.init.zeros_(lin.weight), nn.init.zeros_(lin.bias)
+        self.logits = nn.Conv2d(w, k, 1)
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+        side = cfg.frame_size // 4
+        r = (torch.arange(side, dtype=torch.float32) + 0.5) / side * 2 - 1
+        yy, xx = torch.meshgrid(r, r, indexing="ij")
+        self.register_buffer("coords", torch.stack([xx.reshape(-1), yy.reshape(-1)], -1), persistent=False)
+        self.out = nn.Linear(2 + w, cfg.cond_dim)
+        self.embed = nn.Parameter(0.02 * torch.randn(cfg.frame_cameras * k, cfg.cond_dim))
+
+    def forward(self, pixels: torch.Tensor, present: torch.Tensor | None = None,
+                instruction: torch.Tensor | None = None) -> torch.Tensor:
+        """present: bool [B, n_cams], the frames to encode (the others' tokens are zero: a camera a sample
+        lacks, or one no dataset of the mixture has, costs nothing). instruction: [B, D_t], with frame_film."""
+        return self.project(self.keypoint_features(pixels, present, instruction), present)
+
+    def keypoint_features(self, pixels: torch.Tensor, present: torch.Tensor | None = None,
+                          instruction: torch.Tensor | None = None) -> torch.Tensor:
+        """-> [B, n_cams * keypoints, 2 + w]: each keypoint's expected (x, y) and the features under it."""
+        b, n, s = pixels.shape[0], pixels.shape[1], pixels.shape[2]
+        if n != self.cameras or s != self.size or pixels.shape[3] != self.size:
+            raise ValueError(f"frames of shape {list(pixels.shape)}: the frame encoder takes "
+                             f"[B, {self.cameras}, {self.size}, {self.size}, 3]")
+        flat = pixels.reshape(b * n, s, s, 3)
+        keep = None if present is None or bool(present.all()) else present.reshape(-1).nonzero()[:, 0]
+        x = (flat if keep is None else flat[keep]).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
+        if self.film is None:
+            feat = self.conv(x).flatten(2)                                 # [m, w, h*w]
+        else:
+            if instruction is None:
+                raise ValueError("frame_film: the frame encoder needs the instruction vector")
+            text = instruction.repeat_interleave(n, 0)
+            text = text if keep is None else text[keep]
+            films = iter(self.film)
+            for layer in self.conv:
+                x = layer(x)
+                if isinstance(layer, nn.GroupNorm):
+                    gamma, beta = next(films)(text).chunk(2, -1)
+                    x = x * (1 + gamma[:, :, None, None]) + beta[:, :, None, None]
+            feat = x.flatten(2)
+        att = (self.logits.weight[:, :, 0, 0] @ feat + self.logits.bias[:, None]) / self.log_temperature.exp()
+        att = att.softmax(-1)                                              # [m, k, h*w]
+        where = att @ self.coords                                          # [m, k, 2] expected (x, y) in [-1, 1]
+        what = att @ feat.transpose(1, 2)                                  # [m, k, w]
+        feats = torch.cat([where, what], -1)
+        if keep is not None:
+            feats = feats.new_zeros(b * n, *feats.shape[1:]).index_copy(0, keep, feats)
+        return feats.reshape(b, n * self.keypoints, -1)
+
+    def project(self, feats: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
+        tokens = self.out(feats) + self.embed
+        return tokens if present is None else tokens * present.repeat_interleave(self.keypoints, 1)[..., None]
+
+
 class Encoders(nn.Module):
     """Everything around the transformer: condition, state, action and vision in; action and vision out."""
 
@@ -57,6 +145,17 @@ class Encoders(nn.Module):
         n, w = cfg.num_embodiments, cfg.width
         self.num_embodiments = n
         self.cond = CondEncoder(cfg.cond_dim, cfg.cond_layers, cfg.heads, cfg.cond_width)
+        self.frames = PixelEncoder(cfg) if cfg.frame_cameras else None
+        self.frame_aux = None
+        if cfg.frame_cameras and cfg.frame_aux > 0:
+            # robomimic's BC-MSE head on the keypoints, the instruction and the state: a direct, noise-free
+            # gradient to the encoder (the flow loss gives it a weak one: the head can learn to ignore it)
+            text = self.frames.text[1] - self.frames.text[0]
+            width = cfg.frame_cameras * cfg.keypoints * (2 + cfg.frame_width) + text + cfg.state_dim
+            self.frame_aux = nn.Sequential(nn.Linear(width, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(),
+                                           nn.Linear(256, cfg.chunk * cfg.action_dim))
+        self.aux_weight = cfg.frame_aux
+        self._aux = None
         self.state = CategorySpecificMLP(n, cfg.state_dim, cfg.hidden, w)
         self.action = ActionEncoder(cfg)
         self.action_out = CategorySpecificMLP(n, w, cfg.hidden, cfg.action_dim)
@@ -70,6 +169,37 @@ class Encoders(nn.Module):
         if embodiment.numel() and (int(embodiment.max()) >= self.num_embodiments or int(embodiment.min()) < 0):
             raise ValueError(f"embodiment ids {sorted(set(embodiment.tolist()))} outside the model's "
                              f"{self.num_embodiments} embodiment slots (num_embodiments)")
+
+    def condition(self, batch: dict) -> torch.Tensor:
+        """Phi_t through the condition encoder; a learned frame encoder first writes the camera rows."""
+        cond, mask = batch["cond"], batch["cond_mask"]
+        if self.frames is not None:
+            if "pixels" not in batch:
+                raise ValueError("this model encodes the frames itself: the batch needs `pixels` (uint8 frames)")
+            rows, k = self.frames.cameras * self.frames.keypoints, self.frames.keypoints
+            present, instruction = mask[:, :rows:k], None   # a camera's rows share its mask
+            if self.frames.film is not None or self.frame_aux is not None:
+                # the instruction vector: the mean of its token states (MiniLM's sentence pooling)
+                lo, hi = self.frames.text
+                m = mask[:, rows:, None].to(cond.dtype)
+                instruction = (cond[:, rows:, lo:hi] * m).sum(1) / m.sum(1).clamp(min=1)
+            feats = self.frames.keypoint_features(batch["pixels"], present,
+                                                  instruction if self.frames.film is not None else None)
+            learned = self.frames.project(feats, present)
+            if self.frame_aux is not None and self.training and "action" in batch:
+                x = torch.cat([feats.flatten(1), instruction, batch["state"] * batch["state_mask"]], -1)
+                pred = self.frame_aux(x).view_as(batch["action"])
+                mk = batch["action_mask"].to(pred.dtype)
+                self._aux = ((pred - batch["action"]) ** 2 * mk).sum() / mk.sum().clamp(min=1)
+            cond = torch.cat([cond[:, :rows] + learned.to(cond.dtype), cond[:, rows:]], 1)
+        return self.cond(cond, mask)
+
+    def with_aux(self, total: torch.Tensor, parts: dict) -> tuple[torch.Tensor, dict]:
+        """Add the frame encoder's auxiliary loss of this forward pass (if any) to a model's loss and parts."""
+        aux, self._aux = self._aux, None
+        if aux is None:
+            return total, parts
+        return total + self.aux_weight * aux, {**parts, "frame_bc": aux.detach()}
 
     def action_tokens(self, state, state_mask, actions, tau_a, emb) -> torch.Tensor:
         """[B, 1 + k, width]: the state token, then the noisy action tokens."""

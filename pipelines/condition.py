@@ -18,6 +18,12 @@ A `scene` layout (tokens, dim) replaces all of it: the condition is a per-sample
 `{key}.privileged.npy` of ground-truth scene tokens (DustBench's object poses and roles,
 dustdata/sim/dustbench/privileged.py), its last channel 1 on real tokens: no frames, no text.
 
+A `pixels` layout (size, keypoints) keeps the instruction's tokens and the per-source channels but
+gives each camera `keypoints` rows whose content the model writes: a keypoint encoder trained with the
+head (dust_model/encoders.PixelEncoder) over the camera's frame resized to size x size
+(`frame_pixels`, the same for the loader and the policy). Here those rows carry only the camera's
+source channel and mask; the frozen tower's tokens still make the world-model target.
+
 A `vlm` layout (tokens, dim) replaces it too: the condition is a frozen vision-language model's token
 states over the layout cameras' current frames and the instruction (dustdata/embed/vlm.py), read from
 each sample's `{key}.cond.npy` (float16 [n, dim], real tokens only) or run live, zero-padded to `tokens`
@@ -57,8 +63,16 @@ class ConditionLayout:
     max_text_tokens: int = 16
     scene: tuple[int, int] | None = None   # (tokens, dim) of a privileged scene-state condition
     vlm: tuple[int, int] | None = None     # (tokens, dim) of a VLM token-state condition
+    pixels: tuple[int, int] | None = None  # (frame size, keypoints per camera) of a learned frame encoder
 
     def __post_init__(self):
+        if self.pixels is not None:
+            if self.scene is not None or self.vlm is not None or len(self.pixels) != 2:
+                raise ValueError(f"a learned frame encoder needs (size, keypoints) and frames, got {self.pixels}")
+            size, keypoints = (int(v) for v in self.pixels)
+            if size < 16 or size % 4 or keypoints < 1:
+                raise ValueError(f"frame_size must be a multiple of 4 and >= 16, keypoints >= 1; got {size}, {keypoints}")
+            object.__setattr__(self, "pixels", (size, keypoints))
         if self.vlm is not None:
             if self.scene is not None or len(self.vlm) != 2 or min(self.vlm) < 1 or not self.cameras:
                 raise ValueError(f"a VLM condition needs (tokens, dim) >= 1, at least one camera and no scene; got "
@@ -84,13 +98,18 @@ class ConditionLayout:
         return self.grid * self.grid
 
     @property
+    def frame_tokens(self) -> int:
+        """Condition rows per camera: the pooled grid, or the learned encoder's keypoints."""
+        return self.pixels[1] if self.pixels is not None else self.vision_tokens
+
+    @property
     def tokens(self) -> int:
         """N_c."""
         if self.scene is not None:
             return self.scene[0]
         if self.vlm is not None:
             return self.vlm[0]
-        return len(self.cameras) * self.vision_tokens + self.max_text_tokens
+        return len(self.cameras) * self.frame_tokens + self.max_text_tokens
 
     @property
     def dim(self) -> int:
@@ -102,12 +121,29 @@ class ConditionLayout:
         return self.vision_dim + self.text_dim + len(self.cameras) + 1
 
     def to_dict(self) -> dict:
-        return dict(asdict(self), cameras=list(self.cameras))
+        d = dict(asdict(self), cameras=list(self.cameras))
+        if self.pixels is None:   # layouts (and stream fingerprints) from before the learned encoder stay as they were
+            del d["pixels"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "ConditionLayout":
         return cls(**dict(d, cameras=tuple(d["cameras"]), scene=tuple(d["scene"]) if d.get("scene") else None,
-                          vlm=tuple(d["vlm"]) if d.get("vlm") else None))
+                          vlm=tuple(d["vlm"]) if d.get("vlm") else None,
+                          pixels=tuple(d["pixels"]) if d.get("pixels") else None))
+
+
+def frame_pixels(frames: np.ndarray, size: int) -> np.ndarray:
+    """uint8 RGB [..., H, W, 3] -> uint8 [..., size, size, 3] (cv2 INTER_AREA, as the loader and the policy)."""
+    import cv2
+
+    frames = np.asarray(frames, np.uint8)
+    if frames.shape[-3:-1] == (size, size):
+        return frames
+    flat = frames.reshape(-1, *frames.shape[-3:])
+    out = np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in flat]) if len(flat) else \
+        np.zeros((0, size, size, 3), np.uint8)
+    return out.reshape(*frames.shape[:-3], size, size, 3)
 
 
 def scene_condition(tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -138,7 +174,8 @@ def build_condition(frame_tokens: dict[str, np.ndarray], text_tokens: np.ndarray
     """-> (cond float32 [..., N_c, D_c], cond_mask bool [..., N_c]) for one sample or a batch.
 
     frame_tokens: camera -> [..., 64, D_v] (pooled here to the layout's grid) or already [..., N_v, D_v];
-    a layout camera missing from the dict is padding. frame_mask: camera -> bool [...], False where a
+    a layout camera missing from the dict is padding. With a `pixels` layout the values are not read: a camera
+    in the dict gets its rows' source channel and mask, the model writes their content. frame_mask: camera -> bool [...], False where a
     sample of the batch lacks that camera. text_tokens [..., L, D_t], text_mask bool [..., L]: the
     first `max_text_tokens` are kept.
     """
@@ -147,7 +184,7 @@ def build_condition(frame_tokens: dict[str, np.ndarray], text_tokens: np.ndarray
         raise ValueError(f"camera {unknown[0]!r} is not in the condition layout {list(layout.cameras)}")
     text_tokens, text_mask = np.asarray(text_tokens), np.asarray(text_mask, bool)
     lead = text_mask.shape[:-1]
-    n_v, d_v, d_t = layout.vision_tokens, layout.vision_dim, layout.text_dim
+    n_v, d_v, d_t = layout.frame_tokens, layout.vision_dim, layout.text_dim
     if text_tokens.shape[-1] != d_t:
         raise ValueError(f"text tokens have {text_tokens.shape[-1]} channels, the layout {d_t}")
     n_cams, onehot = len(layout.cameras), d_v + d_t
@@ -156,12 +193,13 @@ def build_condition(frame_tokens: dict[str, np.ndarray], text_tokens: np.ndarray
     for i, cam in enumerate(layout.cameras):
         if cam not in frame_tokens:
             continue
-        tokens = pool_grid(frame_tokens[cam], layout.grid)
-        if tokens.shape[-1] != d_v:
-            raise ValueError(f"camera {cam!r}: frame tokens have {tokens.shape[-1]} channels, the layout {d_v}")
         present = np.ones(lead, bool) if frame_mask is None or cam not in frame_mask else frame_mask[cam]
         rows = slice(i * n_v, (i + 1) * n_v)
-        np.copyto(cond[..., rows, :d_v], tokens, where=present[..., None, None])  # a bool multiply is ~5x slower
+        if layout.pixels is None:
+            tokens = pool_grid(frame_tokens[cam], layout.grid)
+            if tokens.shape[-1] != d_v:
+                raise ValueError(f"camera {cam!r}: frame tokens have {tokens.shape[-1]} channels, the layout {d_v}")
+            np.copyto(cond[..., rows, :d_v], tokens, where=present[..., None, None])  # a bool multiply is ~5x slower
         cond[..., rows, onehot + i] = present[..., None]
         mask[..., rows] = present[..., None]
     m = min(text_mask.shape[-1], layout.max_text_tokens)

@@ -23,7 +23,8 @@ from dust_model import MODELS, PRESETS, DustConfig
 
 STAGES = ("pretrain", "finetune")
 ARCH_KEYS = ("width", "heads", "mmdit_layers", "dit_layers", "ff_mult", "hidden", "cond_layers", "cond_width",
-             "future_tokens", "num_embodiments", "lambda_wm", "lambda_align", "align_layer", "beta_s")
+             "future_tokens", "num_embodiments", "lambda_wm", "lambda_align", "align_layer", "beta_s", "frame_width",
+             "frame_aux")
 
 
 class ConfigError(ValueError):
@@ -48,6 +49,13 @@ class TrainConfig:
     cameras: list = field(default_factory=list)    # condition cameras; empty: all
     condition: str = "embedded"                    # embedded | live | privileged | vlm | vlm_live
     vision: str = ""                               # live mode: the frozen tower (load_vision spec)
+    # the condition's frames: "frozen" (the tower's tokens, the paper's) or "learned" (a keypoint conv encoder
+    # over the raw frames, trained with the head; the world-model target stays the frozen tower's tokens)
+    frames: str = "frozen"
+    frame_size: int = 64                           # learned: frames resized to this square
+    keypoints: int = 16                            # learned: spatial-softmax keypoints per camera
+    frame_shift: int = 4                           # learned: random-shift augmentation in pixels (0: none)
+    frame_film: bool = False                       # learned: FiLM the encoder by the instruction (RT-1, BC-Z)
     vlm: str = ""                                  # vlm_live: the frozen VLM's local folder (vlm:DIR or DIR)
     vlm_layer: int = 0                             # vlm_live: its LLM layer (1..N, negative from the end; 0: N // 2)
     trust_remote_code: bool = False                # vlm_live: run the VLM folder's own model code
@@ -82,7 +90,10 @@ class TrainConfig:
                    "ckpt_every, keep and log_every must be >= 1"),
                   (0 <= self.warmup < 1, f"warmup is a fraction of the steps in [0, 1), got {self.warmup}"),
                   (self.action_frame in ("absolute", "relative"),
-                   f"action_frame must be 'absolute' or 'relative', got {self.action_frame!r}")]
+                   f"action_frame must be 'absolute' or 'relative', got {self.action_frame!r}"),
+                  (self.frames in ("frozen", "learned"), f"frames must be 'frozen' or 'learned', got {self.frames!r}"),
+                  (self.frame_size >= 16 and self.frame_size % 4 == 0 and self.keypoints >= 1 and self.frame_shift >= 0,
+                   "frame_size must be a multiple of 4 and >= 16, keypoints >= 1, frame_shift >= 0")]
         for ok, message in checks:
             if not ok:
                 raise ConfigError(message)

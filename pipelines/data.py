@@ -19,6 +19,10 @@ A batch is a dict of torch tensors, plus `keys` (the sample keys):
     future_mask bool    [B]            has a future (every sample of an episode does: the last k
                                        pair with the episode's last frame)
     embodiment  int64   [B]            registry id
+    pixels      uint8   [B, n_cams, S, S, 3]  only with a learned frame encoder (`pixels=(S, keypoints)`): each
+                                       layout camera's current frame resized to S x S (zeros where a sample
+                                       lacks the camera; its condition rows are then masked), shifted by up
+                                       to `shift` pixels (edge-padded random crop, per frame) when shift > 0
 
 The stream is a pure function of (seed, batch index) for one mixture and loader settings (batch size,
 shuffle, world size, workers):
@@ -36,7 +40,8 @@ instruction and meta members are decoded, never a JPEG; `live` mode decodes the 
 frozen tower in the loader instead. `vlm` reads each sample's precomputed VLM token states
 (`.cond.npy`, dustdata/embed/vlm.py) as the whole condition; `vlm_live` runs the frozen VLM in the
 loader on the layout cameras' JPEGs and the instruction instead. Both read the world-model target from
-the target camera's `.emb.npy`.
+the target camera's `.emb.npy`. With `pixels` the layout cameras' JPEGs are decoded and resized for the
+model's own frame encoder; the world-model target is still the target camera's `.emb.npy`.
 A shard that fails to read, disagrees with its manifest or holds a cut episode is skipped, counted
 (`loader.dataset.corrupt_shards`) and logged; its block's positions are filled from the block's
 other shards (or, if none reads, the next block's), so every later position stays where it was.
@@ -60,8 +65,8 @@ from dustdata.embodiment import Embodiment
 from dustdata.samples import decode_jpeg, decode_npy
 from dustdata.shards.manifest import DatasetError
 from dustdata.shards.reader import Dataset, ErrorPolicy
-from pipelines.condition import EMBEDDED_GRID, ConditionLayout, build_condition, pool_grid, scene_condition, \
-    vlm_condition
+from pipelines.condition import EMBEDDED_GRID, ConditionLayout, build_condition, frame_pixels, pool_grid, \
+    scene_condition, vlm_condition
 from pipelines.normalize import Normalizer, combine
 
 log = logging.getLogger(__name__)
@@ -126,13 +131,15 @@ class MixtureSpec:
     vision: str | None = None                     # the tower's spec, live mode
     embedder: dict = field(default_factory=dict)  # provenance of the vision tower and the text model
     vlm: dict | None = None                       # provenance of the VLM condition (vlm, vlm_live), with `tokens`
+    shift: int = 0                                # learned frame encoder: random shift augmentation (pixels)
 
     @classmethod
     def from_config(cls, entries: list[dict], *, k: int | None = None, vision_grid: int = EMBEDDED_GRID,
                     max_text_tokens: int = 16, cameras: list[str] | None = None, condition: str = "embedded",
                     vision: str | None = None, max_state_dim: int = 0, max_action_dim: int = 0,
                     vlm: str | None = None, vlm_layer: int | None = None, trust_remote_code: bool = False,
-                    action_frame: str = "absolute") -> "MixtureSpec":
+                    action_frame: str = "absolute", pixels: tuple[int, int] | None = None,
+                    shift: int = 0) -> "MixtureSpec":
         """entries: [{"path": dir or [dirs], "weight": w (default 1), "shards": [urls] (optional)}, ...].
 
         An entry's datasets share its weight (their shards are pooled). `shards` replaces one dataset's
@@ -147,6 +154,9 @@ class MixtureSpec:
         the JPEGs of `cameras` (default: all, each dataset must have them) and the instruction.
         max_state_dim, max_action_dim: pad to these (0: the mixture's largest), e.g. to keep a pretrained
         model's state and action heads for a finetuning mixture.
+        pixels: (size, keypoints) for a frame encoder trained with the head (`embedded` or `live`): the layout
+        cameras' frames enter the batch as `pixels` instead of their frozen tokens entering the condition;
+        shift: its random-shift augmentation in pixels (0: none).
         """
         if condition not in CONDITIONS:
             raise LoaderError(f"condition must be one of {', '.join(CONDITIONS)}, got {condition!r}")
@@ -156,6 +166,11 @@ class MixtureSpec:
             raise LoaderError("condition='vlm_live' needs vlm=DIR (a local vision-language model folder)")
         if not entries:
             raise LoaderError("a mixture needs at least one entry {'path': ..., 'weight': ...}")
+        if pixels is not None and condition not in ("embedded", "live"):
+            raise LoaderError(f"a learned frame encoder reads the frames: condition must be embedded or live, "
+                              f"got {condition!r}")
+        if shift < 0 or (shift and pixels is None):
+            raise LoaderError(f"frame_shift={shift}: a shift >= 0, and only with a learned frame encoder")
         sources = [_source(i, e, condition) for i, e in enumerate(entries)]
         datasets = [d for s in sources for d in s.datasets]
         k = _one_k(datasets, k)
@@ -195,11 +210,12 @@ class MixtureSpec:
             log.warning("camera %r is in none of the mixture's datasets (they have %s): its condition tokens are padding",
                         cam, ", ".join(have))
         try:
-            layout = ConditionLayout(tuple(cameras or have), d_v, d_t, int(vision_grid), int(max_text_tokens), scene)
+            layout = ConditionLayout(tuple(cameras or have), d_v, d_t, int(vision_grid), int(max_text_tokens), scene,
+                                     pixels=None if pixels is None else tuple(pixels))
         except ValueError as exc:
             raise LoaderError(str(exc)) from None
         normalizer = _normalizer(datasets, embodiments, action_frame)
-        return cls(sources, k, *dims, layout, normalizer, condition, vision, embedder)
+        return cls(sources, k, *dims, layout, normalizer, condition, vision, embedder, shift=int(shift))
 
     @property
     def samples(self) -> int:
@@ -211,6 +227,7 @@ class MixtureSpec:
         return {"d_s": self.state_dim, "d_a": self.action_dim, "k": self.k, "N_v": lay.vision_tokens,
                 "D_v": lay.vision_dim, "D_t": lay.text_dim, "D_c": lay.dim, "N_c": lay.tokens,
                 "cameras": list(lay.cameras), "samples": self.samples, "condition": self.condition,
+                "pixels": lay.pixels,
                 "embedder": self.embedder, "vlm": self.vlm,
                 "embodiments": {n: {"id": e["id"], "state_dim": len(e["state"]["offset"]),
                                     "action_dim": len(e["action"]["offset"])}
@@ -226,6 +243,8 @@ class MixtureSpec:
         if any(self.normalizer.relative(n) for n in self.normalizer.embodiments
                if self.normalizer.embodiments[n].get("action")):
             desc["action_frame"] = "relative"   # only then, as for the VLM below
+        if self.shift:
+            desc["frame_shift"] = self.shift
         if self.vlm is not None:   # only then: the fingerprints of runs without a VLM stay what they were
             from dustdata.embed.vlm import match_key
 
@@ -419,6 +438,7 @@ class _Part:
     embodiment: np.ndarray         # [n] ids
     scene: np.ndarray | None = None  # [n, N_c, D_c] privileged scene tokens (condition "privileged")
     cond: list | None = None         # n x float16 [n_i, D_c] VLM token states, real tokens only (vlm, vlm_live)
+    pixels: dict | None = None       # layout camera -> uint8 [n, S, S, 3] (a learned frame encoder)
 
 
 def _member(raw: dict, name: str, fn=None):
@@ -468,10 +488,13 @@ class _Reader:
     def _read(self, d: _Dataset, i: int) -> _Part:
         spec, live = self.spec, self.spec.condition == "live"
         vlm = spec.layout.vlm is not None   # the condition is the VLM's: only the target camera's frame tokens
+        pixels = spec.layout.pixels
         cams = [] if vlm else [c for c in spec.layout.cameras if c in d.cameras]
         suffix = ".jpg" if live else ".emb.npy"
         wanted = {"meta.json", "state.npy", "action.npy", "action_mask.npy", "instruction.txt",
-                  *(f"{c}{suffix}" for c in {*cams, d.target})}
+                  *(f"{c}{suffix}" for c in ({d.target} if pixels else {*cams, d.target}))}
+        if pixels:
+            wanted |= {f"{c}.jpg" for c in cams}
         if spec.layout.scene is not None:
             wanted.add(SCENE_MEMBER)
         if spec.condition == "vlm":
@@ -507,7 +530,13 @@ class _Reader:
                                f"[{EMBEDDED_GRID ** 2}, {spec.layout.vision_dim}]")
             return pool_grid(_float32(out), spec.layout.grid)
 
-        frames = {c: tokens(c) for c in dict.fromkeys([*cams, d.target])}
+        frames = {c: tokens(c) for c in dict.fromkeys([*([] if pixels else cams), d.target])}
+        images = None
+        if pixels:
+            images = {}
+            for cam in cams:
+                got = [frame_pixels(_member(r, f"{cam}.jpg", decode_jpeg), pixels[0]) for r in raws]
+                images[cam] = np.stack(got) if got else np.zeros((0, pixels[0], pixels[0], 3), np.uint8)
         if vlm:
             m, n = spec.layout.max_text_tokens, len(raws)
             text, text_mask, text_row = (np.zeros((1, m, spec.layout.text_dim), np.float32), np.zeros((1, m), bool),
@@ -522,9 +551,9 @@ class _Reader:
                 raise _Corrupt(f"member {SCENE_MEMBER} of shape {list(scene.shape[1:])}, expected "
                                f"{list(spec.layout.scene)}")
             scene = _float32(scene)
-        return _Part(keys=[r["__key__"] for r in raws], frames={c: frames[c] for c in cams},
+        return _Part(keys=[r["__key__"] for r in raws], frames={} if pixels else {c: frames[c] for c in cams},
                      target=frames[d.target], future=future, text=text, text_mask=text_mask, text_row=text_row,
-                     scene=scene, cond=cond, **self._robot(d, raws, metas))
+                     scene=scene, cond=cond, pixels=images, **self._robot(d, raws, metas))
 
     def _vlm_cond(self, raws: list[dict]) -> list[np.ndarray]:
         """Each sample's VLM token states, float16 [n_i, D]: read (vlm) or run on its frames (vlm_live)."""
@@ -748,6 +777,7 @@ class MixtureStream(IterableDataset):
             counts += np.bincount(self._draw(rng, cdf, min(1 << 20, before - chunk)), minlength=len(cdf))
         reader = _Reader(self.spec, self._corrupt)
         streams = [_SourceStream(self, reader, i, slot, slots, int(c)) for i, c in enumerate(counts)]
+        index = first
         while True:
             src = self._draw(rng, cdf, self.batch_size)
             picks = []
@@ -755,13 +785,15 @@ class MixtureStream(IterableDataset):
                 where = np.flatnonzero(src == i)
                 if len(where):
                     picks += [(p, rows, where[at]) for p, rows, at in stream.take(len(where))]
-            yield self._collate(picks)
+            # the augmentation's own stream, keyed by the batch index: the source draws above stay replayable
+            yield self._collate(picks, np.random.default_rng([self.seed, 1, self.rank, index]))
+            index += workers
 
     @staticmethod
     def _draw(rng: np.random.Generator, cdf: np.ndarray, n: int) -> np.ndarray:
         return np.minimum(np.searchsorted(cdf, rng.random(n), side="right"), len(cdf) - 1)
 
-    def _collate(self, picks: list) -> dict:
+    def _collate(self, picks: list, rng: np.random.Generator | None = None) -> dict:
         spec, lay, b = self.spec, self.spec.layout, self.batch_size
         n_v, d_v = lay.vision_tokens, lay.vision_dim
         frames = {c: np.zeros((b, n_v, d_v), np.float32) for c in lay.cameras}
@@ -776,6 +808,7 @@ class MixtureStream(IterableDataset):
         keys = [""] * b
         scene = np.zeros((b, lay.tokens, lay.dim), np.float32) if lay.scene is not None else None
         vlm = [None] * b if lay.vlm is not None else None
+        pixels = np.zeros((b, len(lay.cameras), lay.pixels[0], lay.pixels[0], 3), np.uint8) if lay.pixels else None
         for part, rows, where in picks:
             if scene is not None:
                 scene[where] = part.scene[rows]
@@ -784,6 +817,9 @@ class MixtureStream(IterableDataset):
                     vlm[w] = part.cond[r]
             for cam, tokens in part.frames.items():
                 frames[cam][where] = tokens[rows]
+                present[cam][where] = True
+            for cam, images in (part.pixels or {}).items():
+                pixels[where, lay.cameras.index(cam)] = images[rows]
                 present[cam][where] = True
             text[where] = part.text[part.text_row[rows]]
             text_mask[where] = part.text_mask[part.text_row[rows]]
@@ -799,9 +835,23 @@ class MixtureStream(IterableDataset):
             out["cond"], out["cond_mask"] = vlm_condition(vlm, lay)
         else:
             out["cond"], out["cond_mask"] = build_condition(frames, text, text_mask, lay, frame_mask=present)
+        if pixels is not None:
+            out["pixels"] = shift_frames(pixels, spec.shift, rng) if spec.shift else pixels
         batch = {name: torch.from_numpy(a) for name, a in out.items()}
         batch["keys"] = keys
         return batch
+
+
+def shift_frames(pixels: np.ndarray, shift: int, rng: np.random.Generator | None) -> np.ndarray:
+    """uint8 [..., S, S, 3] -> each frame moved by up to `shift` pixels in x and y: an edge-padded random crop
+    (DrQ's augmentation, robomimic's crop randomizer), offsets drawn per frame from rng."""
+    rng = rng if rng is not None else np.random.default_rng(0)
+    lead, (s, _, c) = pixels.shape[:-3], pixels.shape[-3:]
+    flat = pixels.reshape(-1, s, s, c)
+    padded = np.pad(flat, ((0, 0), (shift, shift), (shift, shift), (0, 0)), mode="edge")
+    dy, dx = rng.integers(0, 2 * shift + 1, (2, len(flat)))
+    out = np.stack([padded[i, y:y + s, x:x + s] for i, (y, x) in enumerate(zip(dy, dx))]) if len(flat) else flat
+    return out.reshape(*lead, s, s, c)
 
 
 # -- the loader ----------------------------------------------------------------------------------------

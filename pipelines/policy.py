@@ -11,6 +11,10 @@ pooled and laid out exactly as the training loader does (pipelines/condition.py)
 float16 as the stored embeddings were. The state is normalized with the run's statistics and the
 sampled chunk de-normalized. `reset(seed)` seeds the sampling noise, so an episode is reproducible.
 
+A run with a learned frame encoder (`frames = "learned"`) gets each layout camera's frame resized to the
+run's size exactly as the loader resized the JPEGs (pipelines/condition.frame_pixels) and encodes it itself;
+the frozen tower is then not run at inference.
+
 A run conditioned on a VLM (`condition = "vlm"` or `"vlm_live"`) loads that VLM instead of the tower and
 MiniLM: from the local folder its datasets were embedded from (or `vlm="vlm:DIR"`), weights and processor
 files hash-checked, and builds the same token states live from the frames and the instruction.
@@ -25,7 +29,7 @@ import torch
 
 from dust_model import DustConfig, build
 from pipelines import checkpoint
-from pipelines.condition import ConditionLayout, build_condition, scene_condition, vlm_condition
+from pipelines.condition import ConditionLayout, build_condition, frame_pixels, scene_condition, vlm_condition
 from pipelines.normalize import Normalizer
 
 
@@ -128,6 +132,9 @@ class Policy:
             if not any(cam in images for cam in self.layout.cameras):
                 raise PolicyError(f"no image for any of the policy's cameras {self.cameras} (got {sorted(images)})")
         frames = [{} for _ in observations]
+        if self.layout.pixels is not None:   # the model encodes the frames: only which cameras are present here
+            return [build_condition({c: None for c in self.layout.cameras if c in images},
+                                    *self._text(instruction), self.layout) for images, instruction, _ in observations]
         for cam in self.layout.cameras:
             by_shape: dict[tuple, list[int]] = {}
             for i, (images, _, _) in enumerate(observations):
@@ -137,10 +144,23 @@ class Policy:
                 stack = np.stack([np.asarray(observations[i][0][cam], np.uint8) for i in idx])
                 for i, tokens in zip(idx, self.tower.pooled(stack)):
                     frames[i][cam] = tokens.astype(np.float32)
-        out = []
-        for f, (_, instruction, _) in zip(frames, observations):
-            text = self.text.embed([instruction])
-            out.append(build_condition(f, text["tokens"][0].astype(np.float32), text["mask"][0], self.layout))
+        return [build_condition(f, *self._text(instruction), self.layout)
+                for f, (_, instruction, _) in zip(frames, observations)]
+
+    def _text(self, instruction: str) -> tuple[np.ndarray, np.ndarray]:
+        text = self.text.embed([instruction])
+        return text["tokens"][0].astype(np.float32), text["mask"][0]
+
+    def pixels(self, images: dict[str, np.ndarray]) -> np.ndarray:
+        """The learned frame encoder's input: uint8 [n_cams, S, S, 3], zeros for a camera not given."""
+        size = self.layout.pixels[0]
+        out = np.zeros((len(self.layout.cameras), size, size, 3), np.uint8)
+        for i, cam in enumerate(self.layout.cameras):
+            if cam in images:
+                frame = np.asarray(images[cam])
+                if frame.ndim != 3 or frame.shape[-1] != 3:
+                    raise PolicyError(f"camera {cam!r}: expected an RGB frame [H, W, 3], got shape {list(frame.shape)}")
+                out[i] = frame_pixels(frame, size)
         return out
 
     def _vlm_conditions(self, observations: list[tuple]) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -181,6 +201,8 @@ class Policy:
             padded[:len(state_n)], mask[:len(state_n)] = state_n, True
             rows.append({"embodiment": name, "cond": cond, "cond_mask": cond_mask, "state": padded, "state_mask": mask,
                          "raw_state": np.asarray(o["state"], np.float32)})
+            if self.layout.pixels is not None:
+                rows[-1]["pixels"] = self.pixels(o.get("images") or {})
         return rows
 
     @torch.no_grad()
@@ -190,7 +212,7 @@ class Policy:
         (default: the policy's), so a row's actions do not depend on what it is batched with."""
         cfg, dev, b = self.cfg, self.device, len(rows)
         stack = {key: torch.from_numpy(np.stack([r[key] for r in rows])).to(dev)
-                 for key in ("cond", "cond_mask", "state", "state_mask")}
+                 for key in ("cond", "cond_mask", "state", "state_mask", "pixels") if key in rows[0]}
         batch = {**stack,
                  "action": torch.zeros(b, cfg.chunk, cfg.action_dim, device=dev),
                  "action_mask": torch.zeros(b, cfg.chunk, cfg.action_dim, dtype=torch.bool, device=dev),

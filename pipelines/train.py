@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from dust_model import build, parameter_count
+from dust_model import DustConfig, build, parameter_count
 from pipelines import checkpoint
 from pipelines.config import ConfigError, TrainConfig, load
 from pipelines.data import LoaderError, MixtureSpec, loader_state, make_loader
@@ -64,7 +64,9 @@ def mixture_spec(cfg: TrainConfig, data: list[dict] | None = None) -> MixtureSpe
                                    condition=cfg.condition, vision=cfg.vision or None,
                                    max_state_dim=cfg.max_state_dim, max_action_dim=cfg.max_action_dim,
                                    vlm=cfg.vlm or None, vlm_layer=cfg.vlm_layer or None,
-                                   trust_remote_code=cfg.trust_remote_code, action_frame=cfg.action_frame)
+                                   trust_remote_code=cfg.trust_remote_code, action_frame=cfg.action_frame,
+                                   pixels=(cfg.frame_size, cfg.keypoints) if cfg.frames == "learned" else None,
+                                   shift=cfg.frame_shift if cfg.frames == "learned" else 0)
 
 
 def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
@@ -120,8 +122,10 @@ class Trainer:
         if d_s < 1 or d_a < 1:
             raise ConfigError("the mixture has no state/action dims (action-free video): set max_state_dim and "
                               "max_action_dim to those of the robots you will finetune on, so the head fits them")
+        frames = {} if not info["pixels"] else {"frame_cameras": len(info["cameras"]), "frame_size": info["pixels"][0],
+                                                "keypoints": info["pixels"][1], "frame_film": cfg.frame_film}
         self.model_cfg = cfg.model_config(state_dim=d_s, action_dim=d_a, chunk=info["k"], vision_tokens=info["N_v"],
-                                          vision_dim=info["D_v"], cond_dim=info["D_c"])
+                                          vision_dim=info["D_v"], cond_dim=info["D_c"], **frames)
         torch.manual_seed(cfg.seed)
         self.model = build(cfg.model, self.model_cfg).to(self.device)
         self.embodiment_ids = sorted(e["id"] for e in info["embodiments"].values())
@@ -181,12 +185,22 @@ class Trainer:
         meta = checkpoint.load_meta(ckpt)
         if meta["model"] != self.cfg.model:
             raise CheckpointMismatch(f"init_from {ckpt}: a {meta['model']} model, this run trains {self.cfg.model}")
-        mine, theirs = self.model_cfg.to_dict(), meta["model_config"]
-        diff = sorted(k for k in mine if mine[k] != theirs.get(k) and k not in ("lambda_wm", "lambda_align"))
+        mine, defaults = self.model_cfg.to_dict(), DustConfig().to_dict()
+        theirs = {k: meta["model_config"].get(k, defaults[k]) for k in mine}   # keys added since: their defaults
+        # a learned frame encoder the pretrained run did not have starts fresh (a video-pretrained head, say)
+        fresh_frames = theirs["frame_cameras"] == 0 and mine["frame_cameras"] > 0
+        frame_keys = ("frame_cameras", "frame_size", "keypoints", "frame_width", "frame_film", "frame_aux") \
+            if fresh_frames else ()
+        diff = sorted(k for k in mine if mine[k] != theirs[k] and k not in ("lambda_wm", "lambda_align", *frame_keys))
         if diff:
             raise CheckpointMismatch(f"init_from {ckpt}: incompatible model ({', '.join(f'{k} {theirs.get(k)} vs {mine[k]}' for k in diff)}); "
                                      f"set max_state_dim/max_action_dim/vision_grid/arch to match the pretrained run")
-        self.model.load_state_dict(checkpoint.load_weights(ckpt))
+        weights = checkpoint.load_weights(ckpt)
+        if fresh_frames:
+            weights.update({k: v for k, v in self.model.state_dict().items() if k.startswith("enc.frames.")})
+            if self.main:
+                log.warning("init_from %s: it has no frame encoder; the learned one starts fresh", ckpt)
+        self.model.load_state_dict(weights)
         before = set(meta["trained_embodiment_ids"])
         fresh = [i for i in self.embodiment_ids if i not in before]
         reinit_slots(self.model, fresh, self.cfg.seed)
