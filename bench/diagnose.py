@@ -21,9 +21,12 @@ training budget (preset `small`, batch 32, lr 3e-4, --steps) and the same evalua
   openloop  held-out action MSE (normalized units, 4 Euler steps) of each trained policy.
   budget    `dust` (--models) on both conditions for --budget-steps (the issue's 30 minutes of 2 cores),
             keeping an EMA of the weights; each run evaluated with its raw and with its EMA weights.
+  replan    eval only: each --budget-variants vision run (EMA weights) re-planned every 1, 2 or 8 steps, and
+            with ACT's temporal ensembling of overlapping chunks (`dustdata eval --ensemble`).
 
 Resumable: every finished piece (a run, an evaluation, a probe table) is kept under OUT and skipped;
-`--report-only` rewrites DIAGNOSIS.md from what is there.
+its small result files are copied into bench/diagnosis/ (committed), from which `--report-only` rewrites
+DIAGNOSIS.md, on any machine.
 """
 from __future__ import annotations
 
@@ -42,11 +45,14 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from pipelines.demo import CONFIGS, FULL, ROBOT, Source, prepare  # noqa: E402
 
-STAGES = ("harness", "ceiling", "probes", "openloop")   # and "horizon", "changes" (--variants), "budget"
+STAGES = ("harness", "ceiling", "probes", "openloop")   # and "horizon", "changes" (--variants), "budget", "replan"
 MODELS = ("dust", "groot_dit")
 CONDITIONS = ("vision", "privileged")
 GRIDS = (4, 8)
 HORIZONS = (1, 2, 8)   # exec horizons tried beside the default k // 2 = 4 (stage `horizon`)
+# stage `replan` (eval only, a budget run's EMA weights): exec horizons, then ACT's temporal ensembling
+# (re-planning every step) with the weights exp(-M i) of these M
+REPLAN = {"horizons": (1, 2, 8), "ensembles": (0.0, 0.5)}
 HELD_OUT_SEED = 30_000
 LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
 TOWER_FIT = {"steps": 1500, "batch_size": 64}   # dustdata tower fit's defaults otherwise (128 wide, 4 layers)
@@ -76,8 +82,18 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             # the privileged condition has no frames)
             "budget_learned": ("tiny", {"ema": 0.999, "frames": "learned", "arch": {"frame_aux": 1.0}}),
             # ... the base recipe on 4x the layouts (100 demos per task) for the whole budget
-            "budget_demos100": ("tiny", {"ema": 0.999, "demos": 100})}
-BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100")
+            "budget_demos100": ("tiny", {"ema": 0.999, "demos": 100}),
+            # ... the learned encoder with its auxiliary head on 100 demos per task: at 25 it fitted the training
+            # layouts only (note 14); 4x the layouts is the classic remedy for that
+            "budget_learned100": ("tiny", {"ema": 0.999, "frames": "learned", "arch": {"frame_aux": 1.0}, "demos": 100})}
+BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learned100")
+
+
+def frames_label(variant: str) -> str:
+    """How a vision run's condition sees its frames, for the tables: frozen or learned, and its demos per task."""
+    change = VARIANTS[variant][1]
+    label = "learned" if change.get("frames") == "learned" else "frozen"
+    return label + (f" ({change['demos']} demos per task)" if "demos" in change else "")
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -247,18 +263,21 @@ def ensure_relative_stats(root: Path) -> None:
         stats.write(root, stats.compute(root))
 
 
-def closed_loop(out: Path, run: Path, episodes: int, exec_horizon: int | None = None, weights: str = "auto") -> dict:
-    """The run on the evaluation seeds; exec_horizon None is the evaluator's default (k // 2); weights as
-    `dustdata eval --weights` (auto: the EMA when the run kept one)."""
+def closed_loop(out: Path, run: Path, episodes: int, exec_horizon: int | None = None, weights: str = "auto",
+                ensemble: float | None = None) -> dict:
+    """The run on the evaluation seeds; exec_horizon None is the evaluator's default (k // 2, or 1 with
+    `ensemble`); weights as `dustdata eval --weights` (auto: the EMA when the run kept one); ensemble as
+    `dustdata eval --ensemble`."""
     from dustdata.sim.dustbench import TASKS
     from pipelines.evaluate import evaluate
 
     res = (out / "eval" / run.name / ("" if exec_horizon is None else f"h{exec_horizon}")
-           / ("" if weights == "auto" else weights) / "results.json")
+           / ("" if ensemble is None else f"e{ensemble:g}") / ("" if weights == "auto" else weights) / "results.json")
     if not res.exists():
-        print(f"\n== eval {run.name} exec horizon {exec_horizon or 'default'} weights {weights}", flush=True)
+        print(f"\n== eval {run.name} exec horizon {exec_horizon or 'default'} weights {weights} ensemble {ensemble}",
+              flush=True)
         evaluate(run, tasks=list(TASKS), embodiment=ROBOT, episodes=episodes, seeds=(0,), workers=2, out=res.parent,
-                 exec_horizon=exec_horizon, weights=weights)
+                 exec_horizon=exec_horizon, weights=weights, ensemble=ensemble)
     return json.loads(res.read_text())["settings"][0]
 
 
@@ -459,16 +478,41 @@ def pct(entry: dict) -> str:
     return f"{100 * entry['rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
+KEPT = REPO / "bench" / "diagnosis"   # the small result files of every finished piece, committed (see keep)
+EARLIER = REPO / "bench" / "diagnosis_earlier.md"
+
+
+def keep(out: Path) -> None:
+    """Copy the small result files under OUT (probe and harness tables, evaluations, run summaries, losses and
+    wall times) into bench/diagnosis/, the same layout: the report is written from there, so that it survives
+    OUT (a cache of datasets and checkpoints that a fresh machine does not have)."""
+    import shutil
+
+    wanted = [*out.glob("diagnose/*.json"), *out.glob("eval/**/results.json"),
+              *(f for name in ("summary.json", "wall_s.txt", "metrics.jsonl") for f in out.glob(f"runs/*/{name}"))]
+    for f in wanted:
+        dst = KEPT / f.relative_to(out)
+        if not dst.exists() or dst.read_bytes() != f.read_bytes():
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(f, dst)
+
+
 def report(out: Path, args, seeds: list[int]) -> str:
+    """DIAGNOSIS.md: the tables of runs whose result files were not kept (bench/diagnosis_earlier.md, verbatim),
+    then those from bench/diagnosis/ (after keeping what OUT has), then the notes."""
     from dustdata.sim.dustbench import CATEGORIES, TASKS
     from report import cpu_model
 
+    keep(out)
+    out = KEPT
     diag = out / "diagnose"
     lines = ["# DustBench diagnosis", "",
              f"Written by `bench/diagnose.py` ({time.strftime('%Y-%m-%d %H:%M')}, CPU: {cpu_model()}). Data: 25 expert "
              "demos per task (seeds 0..24, the demo's and the reproduction's), 5 held-out demos per task (seeds "
              f"30000..). Training: preset `small`, batch 32, lr 3e-4, {args.steps} steps, from scratch; evaluation: "
              f"seed set 0, {args.episodes} episodes per task, N_A = 4, exec horizon k/2. Success % [95% Wilson].", ""]
+    if EARLIER.exists():
+        lines += [EARLIER.read_text().rstrip(), ""]
     h = json.loads((diag / "harness.json").read_text()) if (diag / "harness.json").exists() else None
     if h:
         lines += ["## 1. The harness", "",
@@ -567,6 +611,21 @@ def report(out: Path, args, seeds: list[int]) -> str:
                 lines.append(f"| {cond} | {h} | " + " | ".join(pct(row["categories"][c]) for c in CATEGORIES)
                              + f" | {pct(row['overall'])} | {row['act_calls']} |")
         lines.append("")
+    replan = {v: [(label, json.loads(res.read_text())["settings"][0]) for label, res in replan_results(out, v)
+                  if res.exists()] for v in BUDGET_VARIANTS}
+    if any(replan.values()):
+        lines += ["## 7. Re-planning and chunk ensembling (eval only, the budget runs of section 6, EMA weights)", "",
+                  "The same run and episodes re-planned every H steps (chunk k = 8; the default H = 4), and with "
+                  "ACT's temporal ensembling (re-planning every step, the executed action the exp(-M i)-weighted "
+                  "mean of every chunk's action for that step, i = 0 the oldest).", "",
+                  "| run | frames | re-planning | " + " | ".join(CATEGORIES) + " | overall | act calls |",
+                  "|---|---|---|" + "---|" * (len(CATEGORIES) + 2)]
+        for v, rows in replan.items():
+            for label, row in rows:
+                lines.append(f"| {run_dir(out, 'dust', 'vision', 0, v).name} | {frames_label(v)} | {label} | "
+                             + " | ".join(pct(row["categories"][c]) for c in CATEGORIES)
+                             + f" | {pct(row['overall'])} | {row['act_calls']} |")
+        lines.append("")
     budget = {(m, c, v, w): (run, json.loads(res.read_text())["settings"][0]) for v in BUDGET_VARIANTS
               for m in MODELS for c in CONDITIONS for w in ("raw", "ema")
               if (res := out / "eval" / (run := run_dir(out, m, c, 0, v)).name / w / "results.json").exists()}
@@ -584,8 +643,7 @@ def report(out: Path, args, seeds: list[int]) -> str:
                   "|---|---|---|---|---|" + "---|" * (len(TASKS) + len(CATEGORIES) + 3)]
         for (m, c, v, w), (run, row) in budget.items():
             wall = (run / "wall_s.txt").read_text().strip() if (run / "wall_s.txt").exists() else ""
-            frames = "" if c == "privileged" else ("learned" if v == "budget_learned" else "frozen")
-            frames += " (100 demos per task)" if v == "budget_demos100" else ""
+            frames = "" if c == "privileged" else frames_label(v)
             steps = json.loads((run / "summary.json").read_text())["steps"]
             lines.append(f"| {m} | {c} | {frames} | {steps} | {w} | " + " | ".join(pct(row["tasks"][t]) for t in TASKS) + " | "
                          + " | ".join(pct(row["categories"][x]) for x in CATEGORIES) + f" | {pct(row['overall'])} | "
@@ -595,8 +653,7 @@ def report(out: Path, args, seeds: list[int]) -> str:
                 for w in ("raw", "ema"):
                     v, p = budget.get((m, "vision", bv, w)), budget.get((m, "privileged", "budget", w))
                     if v and p and p[1]["overall"]["rate"] > 0:
-                        frames = {"budget": "frozen", "budget_learned": "learned",
-                                  "budget_demos100": "frozen, 100 demos per task"}[bv]
+                        frames = frames_label(bv)
                         lines.append(f"- {m}, {frames} frames, {w} weights: vision / privileged overall success = "
                                      f"{v[1]['overall']['rate'] / p[1]['overall']['rate']:.2f} (target >= 0.8)")
         lines.append("")
@@ -606,6 +663,15 @@ def report(out: Path, args, seeds: list[int]) -> str:
     text = "\n".join(lines)
     (REPO / "bench" / "DIAGNOSIS.md").write_text(text)
     return text
+
+
+def replan_results(out: Path, variant: str) -> list[tuple[str, Path]]:
+    """Stage `replan`'s evaluations of the budget run `variant` (dust, vision, EMA weights): (label, results.json),
+    the default H = 4 first."""
+    base = out / "eval" / run_dir(out, "dust", "vision", 0, variant).name
+    return ([("H = 4 (default)", base / "ema" / "results.json")]
+            + [(f"H = {h}", base / f"h{h}" / "ema" / "results.json") for h in REPLAN["horizons"]]
+            + [(f"ensemble M = {m:g}, H = 1", base / f"e{m:g}" / "ema" / "results.json") for m in REPLAN["ensembles"]])
 
 
 def train_loss(run: Path) -> float:
@@ -675,6 +741,16 @@ def main() -> int:
                         for weights in ("ema", "raw"):
                             closed_loop(args.out, run, args.episodes, weights=weights)
                             report(args.out, args, seeds)
+        if "replan" in stages:   # eval only: a budget run re-planned more or less often, and ensembled
+            for variant in args.budget_variants.split(","):
+                run = run_dir(args.out, "dust", "vision", 0, variant)
+                if (run / "summary.json").exists():
+                    for h in REPLAN["horizons"]:
+                        closed_loop(args.out, run, args.episodes, h, weights="ema")
+                        report(args.out, args, seeds)
+                    for m in REPLAN["ensembles"]:
+                        closed_loop(args.out, run, args.episodes, weights="ema", ensemble=m)
+                        report(args.out, args, seeds)
     print(report(args.out, args, seeds))
     return 0
 

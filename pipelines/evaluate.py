@@ -14,6 +14,9 @@ first H of them are executed open-loop, then the policy sees the new frames and 
 The default H = k // 2 re-plans halfway through each chunk: fresh frames at twice the calls of H = k.
 An episode ends at success or at the task's horizon. The expert is closed-loop, so it acts with
 chunks of one action (H = 1): it is re-queried every step instead of replaying a stale action.
+With `ensemble` M (ACT's temporal ensembling) the action executed at step t is the weighted mean of every
+chunk planned so far that covers t, weight exp(-M i) for the i-th oldest of them (M = 0: a plain mean;
+larger M trusts the newest plan more); the policy then re-plans every step unless H is given.
 """
 from __future__ import annotations
 
@@ -167,9 +170,11 @@ class Job:
 class Rollouts:
     """One process's policy (loaded once) and environments (one per task, re-seeded per episode)."""
 
-    def __init__(self, policy, embodiment: str, image_size: int, n_a: int, exec_horizon: int):
+    def __init__(self, policy, embodiment: str, image_size: int, n_a: int, exec_horizon: int,
+                 ensemble: float | None = None):
         self.policy = policy
         self.embodiment, self.image_size, self.n_a, self.h = embodiment, image_size, n_a, exec_horizon
+        self.ensemble = ensemble
         self.envs = {}
 
     def env(self, task: str):
@@ -218,6 +223,7 @@ class Rollouts:
                                  job.setting.name)
             trace.observe(obs)
         steps, latencies, nfe, done, info = 0, [], 0, False, {"success": False}
+        plans = []   # with `ensemble`: (the step it was planned at, chunk) of every plan still covering a step
         while not done:
             t0 = time.perf_counter()
             chunk = self.act(obs, job.setting, env)
@@ -228,7 +234,11 @@ class Rollouts:
                                 f"{tuple(chunk.shape)}, expected [{self.policy.chunk}, d_a]")
             if trace is not None:
                 trace.plan(chunk)
-            for i, action in enumerate(chunk[:self.h]):
+            actions = chunk[:self.h]
+            if self.ensemble is not None:
+                plans = [(s, c) for s, c in plans if steps - s < len(c)] + [(steps, chunk)]
+                actions = [ensembled(plans, steps + i, self.ensemble) for i in range(self.h)]
+            for i, action in enumerate(actions):
                 # frames are rendered only where someone looks: at the next plan, or for the video / recording
                 obs, done, info = env.step(action, render=shown or (sees and i == self.h - 1))
                 steps += 1
@@ -247,6 +257,14 @@ class Rollouts:
         if trace is not None:
             record["rerun"] = trace.result(info["success"])
         return record
+
+
+def ensembled(plans: list[tuple[int, np.ndarray]], t: int, m: float) -> np.ndarray:
+    """ACT's temporal ensemble: the mean of every plan's action for step t (plans oldest first, each planned
+    at its step s and covering s .. s + len - 1), weighted exp(-m i) for the i-th oldest."""
+    preds = [c[t - s] for s, c in plans if 0 <= t - s < len(c)]
+    w = np.exp(-m * np.arange(len(preds)))
+    return (w[:, None] * np.stack(preds)).sum(0) / w.sum()
 
 
 def write_video(path: Path, frames: list[np.ndarray]) -> None:
@@ -338,9 +356,11 @@ def summarize(setting: Setting, records: list[dict], latencies: list[float], tas
 def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes: int = 10, seeds=(0,), n_a: int = 4,
              qs=(1,), zero_vision: bool = False, exec_horizon: int | None = None, workers: int = 1, out=None,
              video: int = 0, image_size: int = 96, expert_noise: float = DEFAULT_EXPERT_NOISE,
-             weights: str = "auto", server: str | None = None, rerun=None, rerun_episodes: int = 4) -> dict:
+             weights: str = "auto", server: str | None = None, rerun=None, rerun_episodes: int = 4,
+             ensemble: float | None = None) -> dict:
     """Evaluate a policy (see resolve) on DustBench; write results.json/.md/.png (and videos) to `out`, and
-    with `rerun` (a .rrd path) a rerun recording of the first `rerun_episodes` rollouts."""
+    with `rerun` (a .rrd path) a rerun recording of the first `rerun_episodes` rollouts; `ensemble` M: ACT's
+    temporal ensembling of overlapping chunks (see the module's docstring)."""
     from dustdata.progress import progress
     from dustdata.sim.dustbench import TASKS
 
@@ -363,6 +383,10 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
         ident["weights"] = policy.metadata.get("weights")
     elif isinstance(spec, str) and spec != "expert":
         ident["weights"] = "ema" if getattr(policy, "ema", False) else "raw"
+    if ensemble is not None:
+        if not (math.isfinite(ensemble) and ensemble >= 0):
+            raise EvalError(f"ensemble weight M must be a finite number >= 0, got {ensemble}")
+        exec_horizon = 1 if exec_horizon is None else exec_horizon   # ACT re-plans every step
     embodiment, h = _check(tasks, embodiment, policy, exec_horizon, episodes, seeds, n_a, qs, workers, image_size)
     out = Path(out) if out is not None else default_out(policy_spec)
     (out / "videos" if video else out).mkdir(parents=True, exist_ok=True)
@@ -377,7 +401,7 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
         except RecordingError as exc:
             raise EvalError(str(exc)) from None
 
-    main = Rollouts(policy, embodiment, image_size, n_a, h)
+    main = Rollouts(policy, embodiment, image_size, n_a, h, ensemble)
     settings = [Setting("joint", q) for q in qs] + ([Setting("zero_vision", 1)] if zero_vision else [])
     first_seed = episode_seed(seeds[0], tasks[0], 0)
     skipped = {s: why for s in settings if (why := main.refusal(s, tasks[0], first_seed)) is not None}
@@ -401,7 +425,7 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
             import multiprocessing
 
             threads = max(1, (os.cpu_count() or 1) // workers)
-            initargs = (spec, expert_noise, weights, threads, (embodiment, image_size, n_a, h))
+            initargs = (spec, expert_noise, weights, threads, (embodiment, image_size, n_a, h, ensemble))
             # spawned, not forked: each worker makes its own GL context and loads the policy once
             with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                      initializer=_init_worker, initargs=initargs) as pool:
@@ -423,7 +447,7 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
         rows.append(summarize(s, records, latencies, tasks))
     report = {"config": {"bench": "dustbench", "embodiment": embodiment, "tasks": tasks, "episodes": episodes,
                          "seeds": seeds, "n_a": n_a, "qs": qs, "zero_vision": zero_vision, "chunk": policy.chunk,
-                         "exec_horizon": h, "image_size": image_size, "workers": workers, "video": video},
+                         "exec_horizon": h, "ensemble": ensemble, "image_size": image_size, "workers": workers, "video": video},
               "policy": ident, "settings": rows}
     if rerun is not None:
         from dustdata.sim.dustbench import RATE_HZ
@@ -452,7 +476,8 @@ def markdown(report: dict) -> str:
     head = ["setting", *tasks, *categories, "average", "ms/call"]
     lines = [f"DustBench, {c['embodiment']}, policy {report['policy']['spec']}: success rate % [95% Wilson "
              f"interval], {per_task} episodes per task; N_A={c['n_a']}, chunk {c['chunk']}, "
-             f"exec horizon {c['exec_horizon']}.", "",
+             f"exec horizon {c['exec_horizon']}"
+             + (f", chunks ensembled (M = {c['ensemble']:g})" if c.get("ensemble") is not None else "") + ".", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in report["settings"]:
         if row["skipped"] is not None:
@@ -536,6 +561,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zero-vision", action="store_true", help="add a row sampled without vision denoising")
     p.add_argument("--exec-horizon", type=int, default=None, metavar="H",
                    help="actions of each chunk executed open-loop before re-planning (default: k // 2)")
+    p.add_argument("--ensemble", type=float, default=None, metavar="M",
+                   help="ACT's temporal ensembling: execute the exp(-M i)-weighted mean of every overlapping "
+                        "chunk's action for the step (i = 0 the oldest plan; 0: a plain mean); re-plans every "
+                        "step unless --exec-horizon is given (default: off)")
     p.add_argument("--workers", type=int, default=1, help="processes, each loading the policy once (default 1); "
                    "results do not depend on it")
     p.add_argument("--out", default=None, help="default: RUN_DIR/eval (for a checkpoint folder: its run's "
@@ -567,7 +596,8 @@ def main(argv: list[str]) -> int:
                           seeds=args.seeds, n_a=args.n_a, qs=args.q, zero_vision=args.zero_vision,
                           exec_horizon=args.exec_horizon, workers=args.workers, out=args.out, video=args.video,
                           image_size=args.image_size, expert_noise=args.expert_noise, weights=args.weights,
-                          server=args.server, rerun=args.rerun, rerun_episodes=args.rerun_episodes)
+                          server=args.server, rerun=args.rerun, rerun_episodes=args.rerun_episodes,
+                          ensemble=args.ensemble)
     except EvalError as exc:
         print(f"dustdata eval: error: {exc}", file=sys.stderr)
         return 2

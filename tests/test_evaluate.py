@@ -183,3 +183,44 @@ def test_a_run_resolves_once_to_its_latest_checkpoint(tmp_path):
     assert default_out(run) == run / "eval"
     assert default_out(run / "ckpt-0000200") == run / "eval" / "ckpt-0000200"   # not inside a pruned folder
     assert default_out("expert").name == "eval-expert"
+
+
+class RampPolicy(ZeroPolicy):
+    """Each call returns the chunk [call, call, ...] + 10 * position, so an executed action names its plans."""
+    chunk = 3
+
+    def act(self, images, state, instruction, *, embodiment, steps=4, q=1, mode="joint"):
+        call = len(self.seen)
+        super().act(images, state, instruction, embodiment=embodiment, steps=steps, q=q, mode=mode)
+        return np.stack([np.full(4, call + 10.0 * i, np.float32) for i in range(self.chunk)])
+
+
+def test_temporal_ensembling_averages_every_plan_covering_the_step(tmp_path, monkeypatch):
+    from pipelines import evaluate as ev
+
+    executed = []
+    real_env = ev.Rollouts.env
+
+    def spy_env(self, task):
+        env = real_env(self, task)
+        if not getattr(env, "_spied", False):
+            step = env.step
+            env.step = lambda action, render=False: (executed.append(np.array(action)), step(action, render=render))[1]
+            env._spied = True
+        return env
+
+    monkeypatch.setattr(ev.Rollouts, "env", spy_env)
+    report = evaluate(RampPolicy(), tasks=["press_button"], episodes=1, ensemble=0.5, out=tmp_path)
+    assert report["config"]["exec_horizon"] == 1 and report["config"]["ensemble"] == 0.5
+    assert "chunks ensembled (M = 0.5)" in (tmp_path / "results.md").read_text()
+    rec = report["settings"][0]["episodes"][0]
+    assert rec["act_calls"] == rec["steps"] == len(executed) == 40
+    # the probe call is call 0, so the episode's plan j (made at step j) is call j + 1: [j+1, j+11, j+21]
+    w = np.exp(-0.5 * np.arange(3))
+    assert executed[0][0] == pytest.approx(1.0)
+    assert executed[1][0] == pytest.approx((w[0] * 11 + w[1] * 2) / w[:2].sum())
+    for t in range(2, 40):   # plans t-2, t-1, t cover step t, oldest first
+        want = (w[0] * (t - 1 + 20) + w[1] * (t + 10) + w[2] * (t + 1)) / w.sum()
+        assert executed[t] == pytest.approx(np.full(4, want))
+    with pytest.raises(EvalError, match="ensemble weight M must be a finite number >= 0, got -1"):
+        evaluate(RampPolicy(), tasks=["press_button"], episodes=1, ensemble=-1.0, out=tmp_path / "bad")
