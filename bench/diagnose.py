@@ -22,7 +22,8 @@ training budget (preset `small`, batch 32, lr 3e-4, --steps) and the same evalua
   budget    `dust` (--models) on both conditions for --budget-steps (the issue's 30 minutes of 2 cores),
             keeping an EMA of the weights; each run evaluated with its raw and with its EMA weights.
   replan    eval only: each --budget-variants vision run (EMA weights) re-planned every 1, 2 or 8 steps, and
-            with ACT's temporal ensembling of overlapping chunks (`dustdata eval --ensemble`).
+            with ACT's temporal ensembling of overlapping chunks (`dustdata eval --ensemble`), and with one
+            initial noise per episode (`--noise episode`).
 
 Resumable: every finished piece (a run, an evaluation, a probe table) is kept under OUT and skipped;
 its small result files are copied into bench/diagnosis/ (committed), from which `--report-only` rewrites
@@ -52,7 +53,7 @@ GRIDS = (4, 8)
 HORIZONS = (1, 2, 8)   # exec horizons tried beside the default k // 2 = 4 (stage `horizon`)
 # stage `replan` (eval only, a budget run's EMA weights): exec horizons, then ACT's temporal ensembling
 # (re-planning every step) with the weights exp(-M i) of these M
-REPLAN = {"horizons": (1, 2, 8), "ensembles": (0.0, 0.5)}
+REPLAN = {"horizons": (1, 8), "ensembles": (0.0, 0.5), "noise": (4, 8)}   # noise: the horizons run with one noise per episode
 HELD_OUT_SEED = 30_000
 LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
 TOWER_FIT = {"steps": 1500, "batch_size": 64}   # dustdata tower fit's defaults otherwise (128 wide, 4 layers)
@@ -264,7 +265,7 @@ def ensure_relative_stats(root: Path) -> None:
 
 
 def closed_loop(out: Path, run: Path, episodes: int, exec_horizon: int | None = None, weights: str = "auto",
-                ensemble: float | None = None) -> dict:
+                ensemble: float | None = None, noise: str = "fresh") -> dict:
     """The run on the evaluation seeds; exec_horizon None is the evaluator's default (k // 2, or 1 with
     `ensemble`); weights as `dustdata eval --weights` (auto: the EMA when the run kept one); ensemble as
     `dustdata eval --ensemble`."""
@@ -272,12 +273,13 @@ def closed_loop(out: Path, run: Path, episodes: int, exec_horizon: int | None = 
     from pipelines.evaluate import evaluate
 
     res = (out / "eval" / run.name / ("" if exec_horizon is None else f"h{exec_horizon}")
-           / ("" if ensemble is None else f"e{ensemble:g}") / ("" if weights == "auto" else weights) / "results.json")
+           / ("" if ensemble is None else f"e{ensemble:g}") / ("" if noise == "fresh" else f"noise-{noise}")
+           / ("" if weights == "auto" else weights) / "results.json")
     if not res.exists():
-        print(f"\n== eval {run.name} exec horizon {exec_horizon or 'default'} weights {weights} ensemble {ensemble}",
-              flush=True)
+        print(f"\n== eval {run.name} exec horizon {exec_horizon or 'default'} weights {weights} ensemble {ensemble} "
+              f"noise {noise}", flush=True)
         evaluate(run, tasks=list(TASKS), embodiment=ROBOT, episodes=episodes, seeds=(0,), workers=2, out=res.parent,
-                 exec_horizon=exec_horizon, weights=weights, ensemble=ensemble)
+                 exec_horizon=exec_horizon, weights=weights, ensemble=ensemble, noise=noise)
     return json.loads(res.read_text())["settings"][0]
 
 
@@ -617,7 +619,8 @@ def report(out: Path, args, seeds: list[int]) -> str:
         lines += ["## 7. Re-planning and chunk ensembling (eval only, the budget runs of section 6, EMA weights)", "",
                   "The same run and episodes re-planned every H steps (chunk k = 8; the default H = 4), and with "
                   "ACT's temporal ensembling (re-planning every step, the executed action the exp(-M i)-weighted "
-                  "mean of every chunk's action for that step, i = 0 the oldest).", "",
+                  "mean of every chunk's action for that step, i = 0 the oldest), and with every plan of an episode "
+                  "denoised from the same initial noise (`dustdata eval --noise episode`).", "",
                   "| run | frames | re-planning | " + " | ".join(CATEGORIES) + " | overall | act calls |",
                   "|---|---|---|" + "---|" * (len(CATEGORIES) + 2)]
         for v, rows in replan.items():
@@ -671,7 +674,9 @@ def replan_results(out: Path, variant: str) -> list[tuple[str, Path]]:
     base = out / "eval" / run_dir(out, "dust", "vision", 0, variant).name
     return ([("H = 4 (default)", base / "ema" / "results.json")]
             + [(f"H = {h}", base / f"h{h}" / "ema" / "results.json") for h in REPLAN["horizons"]]
-            + [(f"ensemble M = {m:g}, H = 1", base / f"e{m:g}" / "ema" / "results.json") for m in REPLAN["ensembles"]])
+            + [(f"ensemble M = {m:g}, H = 1", base / f"e{m:g}" / "ema" / "results.json") for m in REPLAN["ensembles"]]
+            + [(f"H = {h}, one noise per episode", base / ("" if h == 4 else f"h{h}") / "noise-episode" / "ema"
+                / "results.json") for h in REPLAN["noise"]])
 
 
 def train_loss(run: Path) -> float:
@@ -745,6 +750,9 @@ def main() -> int:
             for variant in args.budget_variants.split(","):
                 run = run_dir(args.out, "dust", "vision", 0, variant)
                 if (run / "summary.json").exists():
+                    for h in REPLAN["noise"]:
+                        closed_loop(args.out, run, args.episodes, None if h == 4 else h, weights="ema", noise="episode")
+                        report(args.out, args, seeds)
                     for h in REPLAN["horizons"]:
                         closed_loop(args.out, run, args.episodes, h, weights="ema")
                         report(args.out, args, seeds)

@@ -159,15 +159,23 @@ def main() -> int:
     p.add_argument("--readouts", default="attn,ss,pix")
     p.add_argument("--pix-epochs", type=int, default=10)
     p.add_argument("--pix-size", type=int, default=48)
+    p.add_argument("--more", action="store_true", help="fit on the 100 demos per task of diagnose's `demos100` "
+                   "variants (out/diag/data/robot + robot_more) instead of 25: do the readouts generalize with 4x "
+                   "the layouts? (held-out demos unchanged; writes readouts-more.json)")
     args = p.parse_args()
     torch.set_num_threads(2)
-    tr_ds, te_ds = args.out / "data" / "robot-priv", args.out / "data" / "robot_heldout-priv"
+    tr_ds, te_ds = [args.out / "data" / "robot-priv"], args.out / "data" / "robot_heldout-priv"
+    if args.more:
+        more = args.out / "data" / "robot_more"
+        if not (more / "manifest.json").exists():
+            raise SystemExit(f"{more}: no such dataset (run bench/diagnose.py with a demos100 variant first)")
+        tr_ds.append(D.privileged(more, args.out / "data" / "robot_more-priv"))
     results = {}
     for readout in args.readouts.split(","):
         t0 = time.time()
         if readout in ("attn", "ss"):
             for grid in (4, 8):
-                x_tr, y_tr = token_table(tr_ds, grid)
+                x_tr, y_tr = (np.concatenate(v) for v in zip(*(token_table(d, grid) for d in tr_ds)))
                 x_te, y_te = token_table(te_ds, grid)
                 dv = (x_tr.shape[1] - TEXT_DIM) // (2 * grid * grid)
                 mu, sd = x_tr.mean(0), x_tr.std(0) + 1e-6
@@ -180,7 +188,7 @@ def main() -> int:
                     results[name] = fit(net, [a], y_tr, [c], y_te, 60)
                     print(json.dumps({name: results[name]}), flush=True)
         elif readout == "pix":
-            im_tr, s_tr, y_tr = pixel_table(tr_ds, args.pix_size)
+            im_tr, s_tr, y_tr = (np.concatenate(v) for v in zip(*(pixel_table(d, args.pix_size) for d in tr_ds)))
             im_te, s_te, y_te = pixel_table(te_ds, args.pix_size)
             f = lambda a: torch.tensor(a, dtype=torch.float32) / 127.5 - 1  # noqa: E731
             torch.manual_seed(0)
@@ -191,7 +199,7 @@ def main() -> int:
         else:
             raise SystemExit(f"unknown readout {readout!r} (attn, ss, pix)")
         print(f"{readout}: {time.time() - t0:.0f} s", flush=True)
-    path = args.out / "diagnose" / "readouts.json"
+    path = args.out / "diagnose" / ("readouts-more.json" if args.more else "readouts.json")
     path.write_text(json.dumps(results, indent=1) + "\n")
     print(json.dumps(results))
     return 0

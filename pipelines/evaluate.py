@@ -17,6 +17,9 @@ chunks of one action (H = 1): it is re-queried every step instead of replaying a
 With `ensemble` M (ACT's temporal ensembling) the action executed at step t is the weighted mean of every
 chunk planned so far that covers t, weight exp(-M i) for the i-th oldest of them (M = 0: a plain mean;
 larger M trusts the newest plan more); the policy then re-plans every step unless H is given.
+With noise = "episode" every act call of an episode starts its denoising from the same noise (the policy is
+re-seeded with the episode's seed before each call) instead of fresh noise per call: where the policy is unsure
+between modes (which button), consecutive plans then tend to pick the same one instead of switching.
 """
 from __future__ import annotations
 
@@ -36,6 +39,7 @@ import numpy as np
 # dustdata.sim.dustbench imports mujoco: it is imported inside functions, so that a worker process
 # can set LP_NUM_THREADS before mujoco (and its software GL) is first loaded.
 
+NOISE = ("fresh", "episode")   # each act call's initial noise: new, or the episode's own every call
 DEFAULT_EXPERT_NOISE = 0.003   # m: the noise of the recorded demonstrations (dustbench.record.NOISE)
 
 
@@ -171,10 +175,10 @@ class Rollouts:
     """One process's policy (loaded once) and environments (one per task, re-seeded per episode)."""
 
     def __init__(self, policy, embodiment: str, image_size: int, n_a: int, exec_horizon: int,
-                 ensemble: float | None = None):
+                 ensemble: float | None = None, noise: str = "fresh"):
         self.policy = policy
         self.embodiment, self.image_size, self.n_a, self.h = embodiment, image_size, n_a, exec_horizon
-        self.ensemble = ensemble
+        self.ensemble, self.noise = ensemble, noise
         self.envs = {}
 
     def env(self, task: str):
@@ -225,6 +229,8 @@ class Rollouts:
         steps, latencies, nfe, done, info = 0, [], 0, False, {"success": False}
         plans = []   # with `ensemble`: (the step it was planned at, chunk) of every plan still covering a step
         while not done:
+            if self.noise == "episode":   # every plan of the episode from the same initial noise
+                self.policy.reset(job.seed)
             t0 = time.perf_counter()
             chunk = self.act(obs, job.setting, env)
             latencies.append((time.perf_counter() - t0) * 1e3)
@@ -357,10 +363,10 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
              qs=(1,), zero_vision: bool = False, exec_horizon: int | None = None, workers: int = 1, out=None,
              video: int = 0, image_size: int = 96, expert_noise: float = DEFAULT_EXPERT_NOISE,
              weights: str = "auto", server: str | None = None, rerun=None, rerun_episodes: int = 4,
-             ensemble: float | None = None) -> dict:
+             ensemble: float | None = None, noise: str = "fresh") -> dict:
     """Evaluate a policy (see resolve) on DustBench; write results.json/.md/.png (and videos) to `out`, and
     with `rerun` (a .rrd path) a rerun recording of the first `rerun_episodes` rollouts; `ensemble` M: ACT's
-    temporal ensembling of overlapping chunks (see the module's docstring)."""
+    temporal ensembling of overlapping chunks, `noise` "fresh" or "episode" (see the module's docstring)."""
     from dustdata.progress import progress
     from dustdata.sim.dustbench import TASKS
 
@@ -383,6 +389,8 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
         ident["weights"] = policy.metadata.get("weights")
     elif isinstance(spec, str) and spec != "expert":
         ident["weights"] = "ema" if getattr(policy, "ema", False) else "raw"
+    if noise not in NOISE:
+        raise EvalError(f"noise must be one of {', '.join(NOISE)}, got {noise!r}")
     if ensemble is not None:
         if not (math.isfinite(ensemble) and ensemble >= 0):
             raise EvalError(f"ensemble weight M must be a finite number >= 0, got {ensemble}")
@@ -401,7 +409,7 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
         except RecordingError as exc:
             raise EvalError(str(exc)) from None
 
-    main = Rollouts(policy, embodiment, image_size, n_a, h, ensemble)
+    main = Rollouts(policy, embodiment, image_size, n_a, h, ensemble, noise)
     settings = [Setting("joint", q) for q in qs] + ([Setting("zero_vision", 1)] if zero_vision else [])
     first_seed = episode_seed(seeds[0], tasks[0], 0)
     skipped = {s: why for s in settings if (why := main.refusal(s, tasks[0], first_seed)) is not None}
@@ -425,7 +433,7 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
             import multiprocessing
 
             threads = max(1, (os.cpu_count() or 1) // workers)
-            initargs = (spec, expert_noise, weights, threads, (embodiment, image_size, n_a, h, ensemble))
+            initargs = (spec, expert_noise, weights, threads, (embodiment, image_size, n_a, h, ensemble, noise))
             # spawned, not forked: each worker makes its own GL context and loads the policy once
             with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                      initializer=_init_worker, initargs=initargs) as pool:
@@ -447,7 +455,7 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
         rows.append(summarize(s, records, latencies, tasks))
     report = {"config": {"bench": "dustbench", "embodiment": embodiment, "tasks": tasks, "episodes": episodes,
                          "seeds": seeds, "n_a": n_a, "qs": qs, "zero_vision": zero_vision, "chunk": policy.chunk,
-                         "exec_horizon": h, "ensemble": ensemble, "image_size": image_size, "workers": workers, "video": video},
+                         "exec_horizon": h, "ensemble": ensemble, "noise": noise, "image_size": image_size, "workers": workers, "video": video},
               "policy": ident, "settings": rows}
     if rerun is not None:
         from dustdata.sim.dustbench import RATE_HZ
@@ -477,7 +485,8 @@ def markdown(report: dict) -> str:
     lines = [f"DustBench, {c['embodiment']}, policy {report['policy']['spec']}: success rate % [95% Wilson "
              f"interval], {per_task} episodes per task; N_A={c['n_a']}, chunk {c['chunk']}, "
              f"exec horizon {c['exec_horizon']}"
-             + (f", chunks ensembled (M = {c['ensemble']:g})" if c.get("ensemble") is not None else "") + ".", "",
+             + (f", chunks ensembled (M = {c['ensemble']:g})" if c.get("ensemble") is not None else "")
+             + (", one noise per episode" if c.get("noise") == "episode" else "") + ".", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in report["settings"]:
         if row["skipped"] is not None:
@@ -565,6 +574,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ACT's temporal ensembling: execute the exp(-M i)-weighted mean of every overlapping "
                         "chunk's action for the step (i = 0 the oldest plan; 0: a plain mean); re-plans every "
                         "step unless --exec-horizon is given (default: off)")
+    p.add_argument("--noise", choices=list(NOISE), default="fresh",
+                   help="each act call's initial denoising noise: fresh (default) or the same for every call of "
+                        "an episode (consecutive plans then tend to commit to the same mode)")
     p.add_argument("--workers", type=int, default=1, help="processes, each loading the policy once (default 1); "
                    "results do not depend on it")
     p.add_argument("--out", default=None, help="default: RUN_DIR/eval (for a checkpoint folder: its run's "
@@ -597,7 +609,7 @@ def main(argv: list[str]) -> int:
                           exec_horizon=args.exec_horizon, workers=args.workers, out=args.out, video=args.video,
                           image_size=args.image_size, expert_noise=args.expert_noise, weights=args.weights,
                           server=args.server, rerun=args.rerun, rerun_episodes=args.rerun_episodes,
-                          ensemble=args.ensemble)
+                          ensemble=args.ensemble, noise=args.noise)
     except EvalError as exc:
         print(f"dustdata eval: error: {exc}", file=sys.stderr)
         return 2

@@ -224,3 +224,29 @@ def test_temporal_ensembling_averages_every_plan_covering_the_step(tmp_path, mon
         assert executed[t] == pytest.approx(np.full(4, want))
     with pytest.raises(EvalError, match="ensemble weight M must be a finite number >= 0, got -1"):
         evaluate(RampPolicy(), tasks=["press_button"], episodes=1, ensemble=-1.0, out=tmp_path / "bad")
+
+
+class NoisyPolicy(ZeroPolicy):
+    """Its chunk is drawn from a generator that reset(seed) re-seeds, as a diffusion policy's initial noise."""
+
+    def reset(self, seed: int) -> None:
+        super().reset(seed)
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, images, state, instruction, *, embodiment, steps=4, q=1, mode="joint"):
+        super().act(images, state, instruction, embodiment=embodiment, steps=steps, q=q, mode=mode)
+        self.chunks = getattr(self, "chunks", []) + [self.rng.normal(size=(self.chunk, 4)).astype(np.float32)]
+        return self.chunks[-1]
+
+
+@pytest.mark.parametrize("noise", ["fresh", "episode"])
+def test_episode_noise_starts_every_plan_from_the_same_noise(noise, tmp_path):
+    policy = NoisyPolicy()
+    report = evaluate(policy, tasks=["press_button"], episodes=1, noise=noise, out=tmp_path)
+    assert report["config"]["noise"] == noise
+    rec = report["settings"][0]["episodes"][0]
+    plans = policy.chunks[1:]   # after the first call's probe
+    assert len(plans) == rec["act_calls"] == 20
+    same = [np.array_equal(plans[0], c) for c in plans[1:]]
+    assert all(same) if noise == "episode" else not any(same)
+    assert ("one noise per episode" in (tmp_path / "results.md").read_text()) == (noise == "episode")
