@@ -491,12 +491,14 @@ def keep(out: Path) -> None:
     import shutil
 
     wanted = [*out.glob("diagnose/*.json"), *out.glob("eval/**/results.json"),
-              *(f for name in ("summary.json", "wall_s.txt", "metrics.jsonl") for f in out.glob(f"runs/*/{name}"))]
+              *(f for name in ("summary.json", "wall_s.txt") for f in out.glob(f"runs/*/{name}"))]
     for f in wanted:
         dst = KEPT / f.relative_to(out)
         if not dst.exists() or dst.read_bytes() != f.read_bytes():
             dst.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(f, dst)
+    for f in out.glob("runs/*/summary.json"):   # a finished run's training loss, not its per-step log (~1 MB)
+        save(KEPT / f.parent.relative_to(out) / "train_loss.json", {"loss_action_last20": train_loss(f.parent)})
 
 
 def report(out: Path, args, seeds: list[int]) -> str:
@@ -613,31 +615,14 @@ def report(out: Path, args, seeds: list[int]) -> str:
                 lines.append(f"| {cond} | {h} | " + " | ".join(pct(row["categories"][c]) for c in CATEGORIES)
                              + f" | {pct(row['overall'])} | {row['act_calls']} |")
         lines.append("")
-    replan = {v: [(label, json.loads(res.read_text())["settings"][0]) for label, res in replan_results(out, v)
-                  if res.exists()] for v in BUDGET_VARIANTS}
-    if any(replan.values()):
-        lines += ["## 7. Re-planning and chunk ensembling (eval only, the budget runs of section 6, EMA weights)", "",
-                  "The same run and episodes re-planned every H steps (chunk k = 8; the default H = 4), and with "
-                  "ACT's temporal ensembling (re-planning every step, the executed action the exp(-M i)-weighted "
-                  "mean of every chunk's action for that step, i = 0 the oldest), and with every plan of an episode "
-                  "denoised from the same initial noise (`dustdata eval --noise episode`).", "",
-                  "| run | frames | re-planning | " + " | ".join(CATEGORIES) + " | overall | act calls |",
-                  "|---|---|---|" + "---|" * (len(CATEGORIES) + 2)]
-        for v, rows in replan.items():
-            for label, row in rows:
-                lines.append(f"| {run_dir(out, 'dust', 'vision', 0, v).name} | {frames_label(v)} | {label} | "
-                             + " | ".join(pct(row["categories"][c]) for c in CATEGORIES)
-                             + f" | {pct(row['overall'])} | {row['act_calls']} |")
-        lines.append("")
     budget = {(m, c, v, w): (run, json.loads(res.read_text())["settings"][0]) for v in BUDGET_VARIANTS
               for m in MODELS for c in CONDITIONS for w in ("raw", "ema")
               if (res := out / "eval" / (run := run_dir(out, m, c, 0, v)).name / w / "results.json").exists()}
     if budget:
         lines += ["## 6. The 30-minute budget (seed 0)", "",
                   "The same recipe as section 2 trained for the steps that fit the issue's 30 minutes of these "
-                  "2 cores (the `steps` column: fewer where a step costs more), cosine over the real step count, keeping an EMA of the weights (decay 0.999 from step 0: "
-                  "the two `budget` runs (25 demos, frozen frames) predate the trainer's EMA warm-up, the later ones "
-                  "have it); one run "
+                  "2 cores (the `steps` column: fewer where a step costs more), cosine over the real step count, keeping an EMA of the weights (decay 0.999, with the trainer's "
+                  "warm-up); one run "
                   "each, evaluated with its raw and with its EMA weights. frames: the condition's frame tokens, "
                   "`frozen` (the `tiny` tower's) or `learned` (the keypoint encoder trained with the head, "
                   "`frames = \"learned\"`).", "",
@@ -660,6 +645,22 @@ def report(out: Path, args, seeds: list[int]) -> str:
                         lines.append(f"- {m}, {frames} frames, {w} weights: vision / privileged overall success = "
                                      f"{v[1]['overall']['rate'] / p[1]['overall']['rate']:.2f} (target >= 0.8)")
         lines.append("")
+    replan = {v: [(label, json.loads(res.read_text())["settings"][0]) for label, res in replan_results(out, v)
+                  if res.exists()] for v in BUDGET_VARIANTS}
+    if any(replan.values()):
+        lines += ["## 7. Re-planning and chunk ensembling (eval only, the budget runs of section 6, EMA weights)", "",
+                  "The same run and episodes re-planned every H steps (chunk k = 8; the default H = 4), and with "
+                  "ACT's temporal ensembling (re-planning every step, the executed action the exp(-M i)-weighted "
+                  "mean of every chunk's action for that step, i = 0 the oldest), and with every plan of an episode "
+                  "denoised from the same initial noise (`dustdata eval --noise episode`).", "",
+                  "| run | frames | re-planning | " + " | ".join(CATEGORIES) + " | overall | act calls |",
+                  "|---|---|---|" + "---|" * (len(CATEGORIES) + 2)]
+        for v, rows in replan.items():
+            for label, row in rows:
+                lines.append(f"| {run_dir(out, 'dust', 'vision', 0, v).name} | {frames_label(v)} | {label} | "
+                             + " | ".join(pct(row["categories"][c]) for c in CATEGORIES)
+                             + f" | {pct(row['overall'])} | {row['act_calls']} |")
+        lines.append("")
     notes = REPO / "bench" / "diagnosis_notes.md"
     if notes.exists():
         lines += [notes.read_text().rstrip(), ""]
@@ -680,6 +681,9 @@ def replan_results(out: Path, variant: str) -> list[tuple[str, Path]]:
 
 
 def train_loss(run: Path) -> float:
+    """The mean action loss over the last 20% of the logged steps (from bench/diagnosis/'s train_loss.json)."""
+    if (kept := run / "train_loss.json").exists():
+        return json.loads(kept.read_text())["loss_action_last20"]
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
     rows = [r["loss_action"] for r in rows if "loss_action" in r]
     return float(np.mean(rows[-max(1, len(rows) // 5):]))
