@@ -21,6 +21,8 @@ training budget (preset `small`, batch 32, lr 3e-4, --steps) and the same evalua
   openloop  held-out action MSE (normalized units, 4 Euler steps) of each trained policy.
   budget    `dust` (--models) on both conditions for --budget-steps (the issue's 30 minutes of 2 cores),
             keeping an EMA of the weights; each run evaluated with its raw and with its EMA weights.
+  precision the privileged `dust` run evaluated with every object's position off by N(0, sigma) per episode
+            (sigma 1, 2, 4 cm): how precisely perception must place the objects, as an R^2 beside section 3's.
   replan    eval only: each --budget-variants vision run (EMA weights) re-planned every 1, 2 or 8 steps, and
             with ACT's temporal ensembling of overlapping chunks (`dustdata eval --ensemble`), and with one
             initial noise per episode (`--noise episode`).
@@ -46,11 +48,13 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from pipelines.demo import CONFIGS, FULL, ROBOT, Source, prepare  # noqa: E402
 
-STAGES = ("harness", "ceiling", "probes", "openloop")   # and "horizon", "changes" (--variants), "budget", "replan"
+STAGES = ("harness", "ceiling", "probes", "openloop")   # and "horizon", "changes" (--variants), "budget", "replan",
+                                                        # "precision"
 MODELS = ("dust", "groot_dit")
 CONDITIONS = ("vision", "privileged")
 GRIDS = (4, 8)
 HORIZONS = (1, 2, 8)   # exec horizons tried beside the default k // 2 = 4 (stage `horizon`)
+PRECISION_CM = (1.0, 2.0, 4.0)   # stage `precision`: per-object position errors (sd, cm) given the privileged policy
 # stage `replan` (eval only, a budget run's EMA weights): exec horizons, then ACT's temporal ensembling
 # (re-planning every step) with the weights exp(-M i) of these M
 REPLAN = {"horizons": (1, 8), "ensembles": (0.0, 0.5), "noise": (4, 8)}   # noise: the horizons run with one noise per episode
@@ -281,6 +285,54 @@ def closed_loop(out: Path, run: Path, episodes: int, exec_horizon: int | None = 
         evaluate(run, tasks=list(TASKS), embodiment=ROBOT, episodes=episodes, seeds=(0,), workers=2, out=res.parent,
                  exec_horizon=exec_horizon, weights=weights, ensemble=ensemble, noise=noise)
     return json.loads(res.read_text())["settings"][0]
+
+
+# ------------------------------------------------------------------------------------- precision
+
+class Perturbed:
+    """A privileged policy whose scene tokens carry a perception error: every object's x and y offset by
+    N(0, sigma) for the whole episode (drawn from the episode's seed), as a readout that misplaces each object
+    of a new layout would. The policy's interface otherwise unchanged."""
+
+    def __init__(self, policy, sigma_cm: float):
+        from dustdata.sim.dustbench.privileged import FEATURES
+
+        self.policy, self.sigma_dm = policy, sigma_cm / 10.0   # the tokens' positions are in dm
+        self.xy, self.valid = [FEATURES.index("x_dm"), FEATURES.index("y_dm")], FEATURES.index("valid")
+        self.offsets = None
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+    def reset(self, seed: int) -> None:
+        self.policy.reset(seed)
+        self.offsets = np.random.default_rng([int(seed), 7]).normal(0.0, self.sigma_dm, (64, 2))
+
+    def act(self, images, state, instruction, *, scene, **kw):
+        scene = np.array(scene, np.float32, copy=True)
+        scene[:, self.xy] += self.offsets[:len(scene)] * scene[:, [self.valid]]   # padding tokens stay zero
+        return self.policy.act(images, state, instruction, scene=scene, **kw)
+
+
+def precision(out: Path, d: dict[str, Path], run: Path, episodes: int) -> None:
+    """Stage `precision`: the privileged `dust` run evaluated with its object positions perturbed (PRECISION_CM),
+    and the layouts' spread, which turns an error into the R^2 a readout with that error would score."""
+    from dustdata.sim.dustbench import TASKS
+    from pipelines.evaluate import evaluate, load_policy, resolve
+
+    spread = out / "diagnose" / "layout_spread.json"
+    if not spread.exists():
+        t = probe_table(d["robot-priv"], 4)
+        first = np.array([i for i in range(len(t["episode"])) if i == 0 or t["episode"][i] != t["episode"][i - 1]])
+        xy = np.concatenate([targets(t["priv"][first][t["task"][first] == k])["target"] for k in TASKS])
+        save(spread, {"named_object_std_cm": (10 * xy.std(0)).round(2).tolist(), "episodes": len(first)})
+    for sigma in PRECISION_CM:
+        res = out / "eval" / run.name / f"precision-{sigma:g}cm" / "results.json"
+        if not res.exists():
+            print(f"\n== eval {run.name} with positions off by N(0, {sigma} cm)", flush=True)
+            spec, _ = resolve(run)
+            evaluate(Perturbed(load_policy(spec), sigma), tasks=list(TASKS), embodiment=ROBOT, episodes=episodes,
+                     seeds=(0,), workers=1, out=res.parent)
 
 
 # ---------------------------------------------------------------------------------------- probes
@@ -661,6 +713,24 @@ def report(out: Path, args, seeds: list[int]) -> str:
                              + " | ".join(pct(row["categories"][c]) for c in CATEGORIES)
                              + f" | {pct(row['overall'])} | {row['act_calls']} |")
         lines.append("")
+    prec = [(sigma, json.loads(res.read_text())["settings"][0]) for sigma in (0.0, *PRECISION_CM)
+            if (res := out / "eval" / run_dir(out, "dust", "privileged", 0).name
+                / ("" if sigma == 0 else f"precision-{sigma:g}cm") / "results.json").exists()]
+    if len(prec) > 1 and (diag / "layout_spread.json").exists():
+        sd = json.loads((diag / "layout_spread.json").read_text())["named_object_std_cm"]
+        lines += ["## 8. How precisely must perception place the objects? (privileged `dust`, seed 0)", "",
+                  f"The privileged run of section 2 ({args.steps} steps) evaluated with every object's x and y "
+                  "offset by N(0, sigma) for the whole episode, as a perception that misplaces the objects of a new "
+                  "layout would. A readout with that error would score R^2 = 1 - sigma^2 / var on the named "
+                  f"object's position, whose spread over the training layouts is {sd[0]:.1f} cm (x) and "
+                  f"{sd[1]:.1f} cm (y).", "",
+                  "| position error sigma (cm) | equivalent R^2 x / y | " + " | ".join(TASKS) + " | "
+                  + " | ".join(CATEGORIES) + " | overall |", "|---|---|" + "---|" * (len(TASKS) + len(CATEGORIES) + 1)]
+        for sigma, row in prec:
+            r2 = " / ".join(f"{1 - sigma ** 2 / v ** 2:.2f}" for v in sd)
+            lines.append(f"| {sigma:g} | {r2} | " + " | ".join(pct(row["tasks"][t]) for t in TASKS) + " | "
+                         + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} |")
+        lines.append("")
     notes = REPO / "bench" / "diagnosis_notes.md"
     if notes.exists():
         lines += [notes.read_text().rstrip(), ""]
@@ -750,6 +820,11 @@ def main() -> int:
                         for weights in ("ema", "raw"):
                             closed_loop(args.out, run, args.episodes, weights=weights)
                             report(args.out, args, seeds)
+        if "precision" in stages:   # how precisely must perception place the objects?
+            run = train(args.out, d, "dust", "privileged", 0, args.steps)
+            closed_loop(args.out, run, args.episodes)
+            precision(args.out, d, run, args.episodes)
+            report(args.out, args, seeds)
         if "replan" in stages:   # eval only: a budget run re-planned more or less often, and ensembled
             for variant in args.budget_variants.split(","):
                 run = run_dir(args.out, "dust", "vision", 0, variant)
