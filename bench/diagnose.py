@@ -22,7 +22,7 @@ training budget (preset `small`, batch 32, lr 3e-4, --steps) and the same evalua
   budget    `dust` (--models) on both conditions for --budget-steps (the issue's 30 minutes of 2 cores),
             keeping an EMA of the weights; each run evaluated with its raw and with its EMA weights.
   precision the privileged `dust` run evaluated with every object's position off by N(0, sigma) per episode
-            (sigma 1, 2, 4 cm): how precisely perception must place the objects, as an R^2 beside section 3's.
+            (sigma 1, 2, 4, 6 cm): how precisely perception must place the objects, as an R^2 beside section 3's.
   replan    eval only: each --budget-variants vision run (EMA weights) re-planned every 1, 2 or 8 steps, and
             with ACT's temporal ensembling of overlapping chunks (`dustdata eval --ensemble`), and with one
             initial noise per episode (`--noise episode`).
@@ -54,7 +54,7 @@ MODELS = ("dust", "groot_dit")
 CONDITIONS = ("vision", "privileged")
 GRIDS = (4, 8)
 HORIZONS = (1, 2, 8)   # exec horizons tried beside the default k // 2 = 4 (stage `horizon`)
-PRECISION_CM = (1.0, 2.0, 4.0)   # stage `precision`: per-object position errors (sd, cm) given the privileged policy
+PRECISION_CM = (1.0, 2.0, 4.0, 6.0)   # stage `precision`: per-object position errors (sd, cm) given the privileged policy
 # stage `replan` (eval only, a budget run's EMA weights): exec horizons, then ACT's temporal ensembling
 # (re-planning every step) with the weights exp(-M i) of these M
 REPLAN = {"horizons": (1, 8), "ensembles": (0.0, 0.5), "noise": (4, 8)}   # noise: the horizons run with one noise per episode
