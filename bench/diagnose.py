@@ -54,10 +54,12 @@ MODELS = ("dust", "groot_dit")
 CONDITIONS = ("vision", "privileged")
 GRIDS = (4, 8)
 HORIZONS = (1, 2, 8)   # exec horizons tried beside the default k // 2 = 4 (stage `horizon`)
-PRECISION_CM = (1.0, 2.0, 4.0, 6.0)   # stage `precision`: per-object position errors (sd, cm) given the privileged policy
+# stage `precision`: the per-object position errors (sd, cm) given to the privileged policy
+PRECISION_CM = (1.0, 2.0, 4.0, 6.0)
 # stage `replan` (eval only, a budget run's EMA weights): exec horizons, then ACT's temporal ensembling
 # (re-planning every step) with the weights exp(-M i) of these M
-REPLAN = {"horizons": (1, 8), "ensembles": (0.0, 0.5), "noise": (4, 8)}   # noise: the horizons run with one noise per episode
+# (noise: the horizons run with one initial noise per episode)
+REPLAN = {"horizons": (1, 8), "ensembles": (0.0, 0.5), "noise": (4, 8)}
 HELD_OUT_SEED = 30_000
 LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
 TOWER_FIT = {"steps": 1500, "batch_size": 64}   # dustdata tower fit's defaults otherwise (128 wide, 4 layers)
@@ -295,8 +297,9 @@ class Perturbed:
     of a new layout would. The policy's interface otherwise unchanged."""
 
     def __init__(self, policy, sigma_cm: float):
-        from dustdata.sim.dustbench.privileged import FEATURES
+        from dustdata.sim.dustbench.privileged import FEATURES, MAX_OBJECTS
 
+        self.max_objects = MAX_OBJECTS
         self.policy, self.sigma_dm = policy, sigma_cm / 10.0   # the tokens' positions are in dm
         self.xy, self.valid = [FEATURES.index("x_dm"), FEATURES.index("y_dm")], FEATURES.index("valid")
         self.offsets = None
@@ -306,7 +309,7 @@ class Perturbed:
 
     def reset(self, seed: int) -> None:
         self.policy.reset(seed)
-        self.offsets = np.random.default_rng([int(seed), 7]).normal(0.0, self.sigma_dm, (64, 2))
+        self.offsets = np.random.default_rng([int(seed), 7]).normal(0.0, self.sigma_dm, (self.max_objects, 2))
 
     def act(self, images, state, instruction, *, scene, **kw):
         scene = np.array(scene, np.float32, copy=True)
@@ -673,7 +676,8 @@ def report(out: Path, args, seeds: list[int]) -> str:
     if budget:
         lines += ["## 6. The 30-minute budget (seed 0)", "",
                   "The same recipe as section 2 trained for the steps that fit the issue's 30 minutes of these "
-                  "2 cores (the `steps` column: fewer where a step costs more), cosine over the real step count, keeping an EMA of the weights (decay 0.999, with the trainer's "
+                  "2 cores (the `steps` column: fewer where a step costs more), cosine over the real step count, "
+                  "keeping an EMA of the weights (decay 0.999, with the trainer's "
                   "warm-up); one run "
                   "each, evaluated with its raw and with its EMA weights. frames: the condition's frame tokens, "
                   "`frozen` (the `tiny` tower's) or `learned` (the keypoint encoder trained with the head, "

@@ -455,7 +455,8 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
         rows.append(summarize(s, records, latencies, tasks))
     report = {"config": {"bench": "dustbench", "embodiment": embodiment, "tasks": tasks, "episodes": episodes,
                          "seeds": seeds, "n_a": n_a, "qs": qs, "zero_vision": zero_vision, "chunk": policy.chunk,
-                         "exec_horizon": h, "ensemble": ensemble, "noise": noise, "image_size": image_size, "workers": workers, "video": video},
+                         "exec_horizon": h, "ensemble": ensemble, "noise": noise, "image_size": image_size,
+                         "workers": workers, "video": video},
               "policy": ident, "settings": rows}
     if rerun is not None:
         from dustdata.sim.dustbench import RATE_HZ
