@@ -26,6 +26,11 @@ training budget (preset `small`, batch 32, lr 3e-4, --steps) and the same evalua
   replan    eval only: each --budget-variants vision run (EMA weights) re-planned every 1, 2 or 8 steps, and
             with ACT's temporal ensembling of overlapping chunks (`dustdata eval --ensemble`), and with one
             initial noise per episode (`--noise episode`).
+  binding   the privileged `dust` with each object's colour in place of its role and the instruction's named
+            colours as one more token (`dustbench privileged --binding`): the ceiling with binding left to learn.
+  which     eval only: the privileged run and every budget vision run on the evaluation episodes, recording
+            which object the gripper goes to: the named one, another of its kind, or none
+            (bench/which_object.py): a policy that finds objects but not the named one shows there.
 
 Resumable: every finished piece (a run, an evaluation, a probe table) is kept under OUT and skipped;
 its small result files are copied into bench/diagnosis/ (committed), from which `--report-only` rewrites
@@ -49,7 +54,7 @@ sys.path.insert(0, str(REPO / "bench"))
 from pipelines.demo import CONFIGS, FULL, ROBOT, Source, prepare  # noqa: E402
 
 STAGES = ("harness", "ceiling", "probes", "openloop")   # and "horizon", "changes" (--variants), "budget", "replan",
-                                                        # "precision"
+                                                        # "precision", "binding", "which"
 MODELS = ("dust", "groot_dit")
 CONDITIONS = ("vision", "privileged")
 GRIDS = (4, 8)
@@ -92,14 +97,22 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "budget_demos100": ("tiny", {"ema": 0.999, "demos": 100}),
             # ... the learned encoder with its auxiliary head on 100 demos per task: at 25 it fitted the training
             # layouts only (note 14); 4x the layouts is the classic remedy for that
-            "budget_learned100": ("tiny", {"ema": 0.999, "frames": "learned", "arch": {"frame_aux": 1.0}, "demos": 100})}
-BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learned100")
+            "budget_learned100": ("tiny", {"ema": 0.999, "frames": "learned", "arch": {"frame_aux": 1.0}, "demos": 100}),
+            # ... the frozen tower's frame tokens FiLM'd by the instruction (`cond_film`), 100 demos per task: the
+            # vision policies reach an object, but the named one at chance (note 24); FiLM gives the colour word a
+            # direct, multiplicative say over every frame token
+            "budget_film100": ("tiny", {"ema": 0.999, "demos": 100, "cond_film": True}),
+            # stage `binding` (privileged only): exact positions, each object's colour instead of its role, and the
+            # instruction's named colours as a token: what is left to learn is which object the instruction names
+            "binding": ("tiny", {"scene": "binding"})}
+BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learned100", "budget_film100")
 
 
 def frames_label(variant: str) -> str:
     """How a vision run's condition sees its frames, for the tables: frozen or learned, and its demos per task."""
     change = VARIANTS[variant][1]
     label = "learned" if change.get("frames") == "learned" else "frozen"
+    label += ", FiLM'd by the instruction" if change.get("cond_film") else ""
     return label + (f" ({change['demos']} demos per task)" if "demos" in change else "")
 
 
@@ -114,14 +127,14 @@ def data(out: Path) -> dict[str, Path]:
     return got
 
 
-def privileged(src: Path, dst: Path) -> Path:
+def privileged(src: Path, dst: Path, binding: bool = False) -> Path:
     import shutil
 
     from dustdata.sim.dustbench.privileged import annotate
 
     if not (dst / "manifest.json").exists():
         shutil.rmtree(dst, ignore_errors=True)
-        annotate(src, dst)
+        annotate(src, dst, binding=binding)
     return dst
 
 
@@ -245,6 +258,9 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
         d = tower_data(out, d, tower)
         base = tomllib.loads((CONFIGS / "demo_joint.toml").read_text())
         path = [str(d["robot-priv"] if condition == "privileged" else d["robot"])]
+        if change.get("scene") == "binding":   # the colour-and-instruction scene tokens (section 10)
+            change = {k: v for k, v in change.items() if k != "scene"}
+            path = [str(privileged(d["robot"], out / "data" / "robot-bind", binding=True))]
         if "demos" in change:   # the extra demos, recorded from the seeds after the first 25
             change = dict(change)
             extra = change.pop("demos") - FULL.robot_episodes
@@ -545,7 +561,7 @@ def keep(out: Path) -> None:
     OUT (a cache of datasets and checkpoints that a fresh machine does not have)."""
     import shutil
 
-    wanted = [*out.glob("diagnose/*.json"), *out.glob("eval/**/results.json"),
+    wanted = [*out.glob("diagnose/*.json"), *out.glob("eval/**/results.json"), *out.glob("eval/**/which.json"),
               *(f for name in ("summary.json", "wall_s.txt") for f in out.glob(f"runs/*/{name}"))]
     for f in wanted:
         dst = KEPT / f.relative_to(out)
@@ -735,12 +751,78 @@ def report(out: Path, args, seeds: list[int]) -> str:
             lines.append(f"| {sigma:g} | {r2} | " + " | ".join(pct(row["tasks"][t]) for t in TASKS) + " | "
                          + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} |")
         lines.append("")
+    lines += which_table(out, args)
+    ceil = [(name, json.loads(res.read_text())["settings"][0]) for name, variant in
+            (("roles (section 8's reference)", "base"), ("colours + the instruction's colours (binding)", "binding"))
+            if (res := out / "eval" / run_dir(out, "dust", "privileged", 0, variant).name / "results.json").exists()]
+    if len(ceil) > 1:
+        lines += ["## 10. The binding ceiling (privileged `dust`, seed 0, the same demos and steps)", "",
+                  "Exact object positions either way. `roles`: each token says which object the instruction names "
+                  "(target, goal, other). `binding`: each token has the object's colour instead, and one more token "
+                  "the instruction's named colours (`dustbench privileged --binding`), so the head must learn which "
+                  "object a colour word picks out, as a vision policy must, with nothing left to perceive.", "",
+                  "| scene tokens | " + " | ".join(TASKS) + " | " + " | ".join(CATEGORIES) + " | overall |",
+                  "|---|" + "---|" * (len(TASKS) + len(CATEGORIES) + 1)]
+        for name, row in ceil:
+            lines.append(f"| {name} | " + " | ".join(pct(row["tasks"][t]) for t in TASKS) + " | "
+                         + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} |")
+        lines.append("")
     notes = REPO / "bench" / "diagnosis_notes.md"
     if notes.exists():
         lines += [notes.read_text().rstrip(), ""]
     text = "\n".join(lines)
     (REPO / "bench" / "DIAGNOSIS.md").write_text(text)
     return text
+
+
+def which_runs(out: Path) -> list[Path]:
+    """Stage `which`'s runs: the privileged reference of section 8 and the binding ceiling, then every budget run
+    on vision."""
+    runs = [run_dir(out, "dust", "privileged", 0), run_dir(out, "dust", "privileged", 0, "binding")] \
+        + [run_dir(out, "dust", "vision", 0, v) for v in BUDGET_VARIANTS]
+    return [r for r in runs if (r / "summary.json").exists()]
+
+
+def which_file(out: Path, run: Path) -> Path:
+    """Where stage `which` writes a run's result: under its EMA weights where it kept them, else its raw ones."""
+    ema = json.loads((run / "run.json").read_text())["config"].get("ema", 0)
+    return out / "eval" / run.name / "which" / ("ema" if ema else "raw") / "which.json"
+
+
+def which_stage(out: Path, run: Path, episodes: int) -> None:
+    """Stage `which` for one run (its EMA weights where it kept them): bench/which_object.py on every task."""
+    from which_object import which
+
+    res = which_file(out, run)
+    if not res.exists():
+        print(f"\n== which object: {run.name}", flush=True)
+        weights = res.parent.name
+        save(res, which(run, weights, episodes=episodes, log=lambda line: print(line, flush=True)))
+
+
+def which_table(out: Path, args) -> list[str]:
+    """Section 9 from the kept which.json files."""
+    from dustdata.sim.dustbench import TASKS
+
+    found = sorted(out.glob("eval/*/which/*/which.json"), key=lambda f: (not f.parts[-4].startswith("dust-priv"), f))
+    if not found:
+        return []
+    lines = ["## 9. Which object does the gripper go to? (`bench/which_object.py`, the same episodes)", "",
+             "Per task, the episodes whose gripper came within 4 cm (xy) of the named object (`t`), of another "
+             "candidate of the same kind (`o`: another cube, drawer, block or button; a pick counts until its fingers "
+             "first close), or of none (`n`), and the successes (`s`). Where the policy reaches an object, `t / (t + o)` "
+             "is how often it is the named one: chance is 1/3 for three cubes or buttons, 1/2 for two drawers or blocks.",
+             "", "| run | weights | " + " | ".join(f"{t} t/o/n (s)" for t in TASKS) + " | named among reached |",
+             "|---|---|" + "---|" * (len(TASKS) + 1)]
+    for f in found:
+        r = json.loads(f.read_text())["tasks"]
+        t = sum(r[k]["target"] for k in TASKS if k in r)
+        o = sum(r[k]["other"] for k in TASKS if k in r)
+        cells = [f"{r[k]['target']}/{r[k]['other']}/{r[k]['none']} ({r[k]['successes']})" if k in r else "-"
+                 for k in TASKS]
+        lines.append(f"| {f.parts[-4]} | {f.parts[-2]} | " + " | ".join(cells)
+                     + f" | {t}/{t + o} = {100 * t / max(1, t + o):.0f}% |")
+    return lines + [""]
 
 
 def replan_results(out: Path, variant: str) -> list[tuple[str, Path]]:
@@ -829,6 +911,14 @@ def main() -> int:
             closed_loop(args.out, run, args.episodes)
             precision(args.out, d, run, args.episodes)
             report(args.out, args, seeds)
+        if "binding" in stages:   # the binding ceiling: privileged positions, the named object to find by colour
+            run = train(args.out, d, "dust", "privileged", 0, args.steps, "binding")
+            closed_loop(args.out, run, args.episodes)
+            report(args.out, args, seeds)
+        if "which" in stages:   # eval only: which object the gripper goes to (the named one, another, none)
+            for run in which_runs(args.out):
+                which_stage(args.out, run, args.episodes)
+                report(args.out, args, seeds)
         if "replan" in stages:   # eval only: a budget run re-planned more or less often, and ensembled
             for variant in args.budget_variants.split(","):
                 run = run_dir(args.out, "dust", "vision", 0, variant)

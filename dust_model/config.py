@@ -40,6 +40,9 @@ class DustConfig:
     frame_width: int = 32          # channels of its conv stack
     frame_film: bool = False       # FiLM its conv blocks by the instruction (the mean of its text tokens), as RT-1
     frame_aux: float = 0.0         # weight of an auxiliary MSE regression of the chunk from its keypoints (0: none)
+    # FiLM of the condition's frame tokens by the instruction (the mean of its text tokens), after the condition
+    # encoder: the layout's sources (cameras + 1 for the text) when on, 0 off (encoders.CondFiLM)
+    cond_film_sources: int = 0
     # objective
     lambda_wm: float = 1.0
     lambda_align: float = 0.2      # FLARE's alignment weight

@@ -137,6 +137,33 @@ class PixelEncoder(nn.Module):
         return tokens if present is None else tokens * present.repeat_interleave(self.keypoints, 1)[..., None]
 
 
+class CondFiLM(nn.Module):
+    """FiLM of the condition's frame tokens by the instruction (RT-1 and BC-Z condition their image features
+    on the instruction so; here the frozen tower's tokens, after the condition encoder). The instruction
+    vector is the mean of its text tokens' channels (MiniLM's sentence pooling), read from Phi_t before the
+    encoder: its text tokens are those of the last source channel, its text channels [D_v, D_c - sources).
+    Every real frame token x becomes x (1 + gamma) + beta; the text tokens and padding pass unchanged. The
+    map starts at zero (the identity), so a run starts as without it."""
+
+    def __init__(self, cfg: DustConfig):
+        super().__init__()
+        self.text = (cfg.vision_dim, cfg.cond_dim - cfg.cond_film_sources)
+        if cfg.cond_film_sources < 2 or self.text[1] <= self.text[0]:
+            raise ValueError(f"cond_film needs a frame source and text channels in the condition (cond_dim "
+                             f"{cfg.cond_dim}, vision_dim {cfg.vision_dim}, {cfg.cond_film_sources} sources)")
+        self.map = nn.Linear(self.text[1] - self.text[0], 2 * cfg.cond_out)
+        nn.init.zeros_(self.map.weight), nn.init.zeros_(self.map.bias)
+
+    def forward(self, raw: torch.Tensor, mask: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """raw: Phi_t [B, N_c, D_c] as built; cond: the encoder's output [B, N_c, cond_out] -> the same, FiLM'd."""
+        is_text = raw[..., -1] > 0.5
+        m = (mask & is_text)[..., None].to(raw.dtype)
+        instruction = (raw[..., self.text[0]:self.text[1]] * m).sum(1) / m.sum(1).clamp(min=1)
+        gamma, beta = self.map(instruction.to(cond.dtype)).chunk(2, -1)
+        frame = (mask & ~is_text)[..., None].to(cond.dtype)
+        return cond + frame * (cond * gamma[:, None] + beta[:, None])
+
+
 class Encoders(nn.Module):
     """Everything around the transformer: condition, state, action and vision in; action and vision out."""
 
@@ -146,6 +173,7 @@ class Encoders(nn.Module):
         self.num_embodiments = n
         self.cond = CondEncoder(cfg.cond_dim, cfg.cond_layers, cfg.heads, cfg.cond_width)
         self.frames = PixelEncoder(cfg) if cfg.frame_cameras else None
+        self.cond_film = CondFiLM(cfg) if cfg.cond_film_sources else None
         self.frame_aux = None
         if cfg.frame_cameras and cfg.frame_aux > 0:
             # robomimic's BC-MSE head on the keypoints, the instruction and the state: a direct, noise-free
@@ -192,7 +220,8 @@ class Encoders(nn.Module):
                 mk = batch["action_mask"].to(pred.dtype)
                 self._aux = ((pred - batch["action"]) ** 2 * mk).sum() / mk.sum().clamp(min=1)
             cond = torch.cat([cond[:, :rows] + learned.to(cond.dtype), cond[:, rows:]], 1)
-        return self.cond(cond, mask)
+        out = self.cond(cond, mask)
+        return out if self.cond_film is None else self.cond_film(cond, mask, out)
 
     def with_aux(self, total: torch.Tensor, parts: dict) -> tuple[torch.Tensor, dict]:
         """Add the frame encoder's auxiliary loss of this forward pass (if any) to a model's loss and parts."""

@@ -56,6 +56,7 @@ class TrainConfig:
     keypoints: int = 16                            # learned: spatial-softmax keypoints per camera
     frame_shift: int = 4                           # learned: random-shift augmentation in pixels (0: none)
     frame_film: bool = False                       # learned: FiLM the encoder by the instruction (RT-1, BC-Z)
+    cond_film: bool = False                        # FiLM every frame token of the condition by the instruction
     vlm: str = ""                                  # vlm_live: the frozen VLM's local folder (vlm:DIR or DIR)
     vlm_layer: int = 0                             # vlm_live: its LLM layer (1..N, negative from the end; 0: N // 2)
     trust_remote_code: bool = False                # vlm_live: run the VLM folder's own model code

@@ -200,9 +200,10 @@ class Rollouts:
         images = {cam: obs["images"][cam] for cam in self.policy.cameras if cam in obs["images"]}
         extra = {}
         if getattr(self.policy, "privileged", False):   # the ceiling: ground-truth scene tokens, no frames
-            from dustdata.sim.dustbench.privileged import observe
+            from dustdata.sim.dustbench.privileged import BINDING_DIM, BINDING_TOKENS, observe
 
-            extra["scene"] = observe(env)[0]
+            shape = getattr(getattr(self.policy, "layout", None), "scene", None)   # which scene tokens it was trained on
+            extra["scene"] = observe(env, binding=shape == (BINDING_TOKENS, BINDING_DIM))[0]
         return np.asarray(self.policy.act(images, obs["state"], obs["instruction"], embodiment=self.embodiment,
                                           steps=self.n_a, q=setting.q, mode=setting.mode, **extra))
 

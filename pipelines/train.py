@@ -124,6 +124,12 @@ class Trainer:
                               "max_action_dim to those of the robots you will finetune on, so the head fits them")
         frames = {} if not info["pixels"] else {"frame_cameras": len(info["cameras"]), "frame_size": info["pixels"][0],
                                                 "keypoints": info["pixels"][1], "frame_film": cfg.frame_film}
+        if cfg.cond_film:
+            lay = info["layout"]
+            if lay.scene is not None or lay.vlm is not None or not lay.cameras or not lay.text_dim:
+                raise ConfigError(f"cond_film FiLMs frame tokens by the instruction: the {cfg.condition!r} condition "
+                                  f"has no frame and text tokens")
+            frames["cond_film_sources"] = len(info["cameras"]) + 1
         self.model_cfg = cfg.model_config(state_dim=d_s, action_dim=d_a, chunk=info["k"], vision_tokens=info["N_v"],
                                           vision_dim=info["D_v"], cond_dim=info["D_c"], **frames)
         torch.manual_seed(cfg.seed)
@@ -191,7 +197,11 @@ class Trainer:
         fresh_frames = theirs["frame_cameras"] == 0 and mine["frame_cameras"] > 0
         frame_keys = ("frame_cameras", "frame_size", "keypoints", "frame_width", "frame_film", "frame_aux") \
             if fresh_frames else ()
-        diff = sorted(k for k in mine if mine[k] != theirs[k] and k not in ("lambda_wm", "lambda_align", *frame_keys))
+        # so does a FiLM of the condition by the instruction (it starts as the identity)
+        fresh_film = theirs["cond_film_sources"] == 0 and mine["cond_film_sources"] > 0
+        film_keys = ("cond_film_sources",) if fresh_film else ()
+        diff = sorted(k for k in mine if mine[k] != theirs[k]
+                      and k not in ("lambda_wm", "lambda_align", *frame_keys, *film_keys))
         if diff:
             raise CheckpointMismatch(f"init_from {ckpt}: incompatible model ({', '.join(f'{k} {theirs.get(k)} vs {mine[k]}' for k in diff)}); "
                                      f"set max_state_dim/max_action_dim/vision_grid/arch to match the pretrained run")
@@ -200,6 +210,8 @@ class Trainer:
             weights.update({k: v for k, v in self.model.state_dict().items() if k.startswith("enc.frames.")})
             if self.main:
                 log.warning("init_from %s: it has no frame encoder; the learned one starts fresh", ckpt)
+        if fresh_film:
+            weights.update({k: v for k, v in self.model.state_dict().items() if k.startswith("enc.cond_film.")})
         self.model.load_state_dict(weights)
         before = set(meta["trained_embodiment_ids"])
         fresh = [i for i in self.embodiment_ids if i not in before]

@@ -12,9 +12,9 @@ from dustdata.samples import decode_npy
 from dustdata.shards.manifest import DatasetError, load_manifest
 from dustdata.shards.rewrite import add_members, read_samples
 from dustdata.sim.dustbench import cli, make_env
-from dustdata.sim.dustbench.privileged import DIM, FEATURES, MAX_OBJECTS, PrivilegedError, episode_source, observe, \
-    replay
-from pipelines.config import load
+from dustdata.sim.dustbench.privileged import BINDING_DIM, BINDING_FEATURES, BINDING_TOKENS, DIM, FEATURES, \
+    MAX_OBJECTS, PrivilegedError, episode_source, observe, replay
+from pipelines.config import ConfigError, load
 from pipelines.data import LoaderError, MixtureSpec, make_loader
 from pipelines.evaluate import evaluate
 from pipelines.policy import Policy, PolicyError
@@ -69,6 +69,42 @@ def test_every_sample_gets_the_scene_the_environment_had(datasets, capsys):
     np.testing.assert_allclose(tok.astype(np.float32), observe(env)[0], atol=2e-3)
     drawer = first["open_drawer"]
     assert drawer[:2, COL["kind:drawer"]].all() and drawer[:2, COL["role:target"]].sum() == 1
+
+
+def test_the_binding_tokens_carry_colours_and_the_instructions_colours_not_roles(datasets, tmp_path):
+    bcol = {f: i for i, f in enumerate(BINDING_FEATURES)}
+    for task, seed in (("pick_place_bowl", 3), ("press_button", 4)):
+        env = make_env(task, CART, seed)
+        env.reset(render=False)
+        tok, mask = observe(env, binding=True)
+        roles, _ = observe(env)
+        n = int(roles[:, COL["valid"]].sum())
+        assert tok.shape == (BINDING_TOKENS, BINDING_DIM) and mask.tolist() == [True] * n + [False] * (5 - n) + [True]
+        same = ["x_dm", "y_dm", "z_dm", "sin_yaw", "cos_yaw", "joint"]
+        np.testing.assert_array_equal(tok[:n][:, [bcol[f] for f in same]], roles[:n][:, [COL[f] for f in same]])
+        lay = env.layout
+        colours = [*lay["cube_colours"], *lay["bowl_colours"]] if task == "pick_place_bowl" else lay["colours"]
+        for j, colour in enumerate(colours):
+            assert tok[j, bcol[f"colour:{colour}"]] == 1
+            assert tok[j, [bcol[f] for f in bcol if f.startswith("colour:")]].sum() == 1
+        named = tok[-1]
+        words = list(env.layout["words"].values())
+        assert named[bcol["instruction"]] == 1 and not tok[:-1, bcol["instruction"]].any()
+        assert [f for f in bcol if f.startswith("named") and named[bcol[f]]] == [f"named{i}:{w}"
+                                                                               for i, w in enumerate(words)]
+        assert words[0] in env.instruction
+    emb, _ = datasets   # the CLI writes them by replay, the manifest naming the layout
+    assert cli.main(["privileged", str(emb), "-o", str(tmp_path / "bind"), "--binding"]) == 0
+    m = load_manifest(tmp_path / "bind")["privileged"]
+    assert (m["tokens"], m["dim"], m["binding"]) == (BINDING_TOKENS, BINDING_DIM, True)
+    assert all(decode_npy(mm["privileged.npy"]).shape == (BINDING_TOKENS, BINDING_DIM)
+               for _, mm in samples(tmp_path / "bind"))
+    # a policy trained on them is fed the same layout by the evaluator
+    Trainer(load(base={"out": str(tmp_path / "run"), "preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0,
+                       "condition": "privileged", "data": [{"path": str(tmp_path / "bind")}]})).fit()
+    assert Policy.load(tmp_path / "run").layout.scene == (BINDING_TOKENS, BINDING_DIM)
+    report = evaluate(tmp_path / "run", tasks=["press_button"], embodiment=CART, episodes=1, out=tmp_path / "eval")
+    assert report["settings"][0]["overall"]["episodes"] == 1
 
 
 def test_the_opened_drawer_shows_in_its_joint_over_the_episode(datasets):
@@ -128,6 +164,8 @@ def test_a_privileged_policy_trains_acts_on_the_scene_and_evaluates(datasets, tm
     cfg = load(base={"out": str(tmp_path / "run"), "preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0,
                      "condition": "privileged", "data": [{"path": str(priv)}]})
     Trainer(cfg).fit()
+    with pytest.raises(ConfigError, match="cond_film FiLMs frame tokens by the instruction"):   # no frames, no text
+        Trainer(load(base={**cfg.to_dict(), "out": str(tmp_path / "film"), "cond_film": True}))
     policy = Policy.load(tmp_path / "run")
     assert policy.privileged and policy.cameras == []
     env = make_env("press_button", CART, 4)

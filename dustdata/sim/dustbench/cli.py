@@ -99,9 +99,11 @@ def main(argv: list[str] | None = None) -> int:
                        "training config). A recording that does not replay is refused with its episode and step.")
     v.add_argument("dataset", type=Path, help="an embedded dataset converted from `record --kind mcap` logs")
     v.add_argument("-o", "--out", type=Path, required=True, help="a new folder")
+    v.add_argument("--binding", action="store_true", help="each object's colour instead of its role, and a last "
+                   "token with the instruction's named colours: only the instruction's binding left to learn")
     args = p.parse_args(argv)
     if args.verb == "privileged":
-        return _privileged(args.dataset, args.out)
+        return _privileged(args.dataset, args.out, args.binding)
     if args.episodes < 1 or args.workers < 1:
         p.error("--episodes and --workers must be >= 1")
     if args.image_size < 16 or args.image_size % 2:
@@ -130,14 +132,14 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _privileged(dataset: Path, out: Path) -> int:
+def _privileged(dataset: Path, out: Path, binding: bool = False) -> int:
     import sys
 
     from dustdata.shards.manifest import DatasetError
     from dustdata.sim.dustbench.privileged import PrivilegedError, annotate
 
     try:
-        m = annotate(dataset, out)
+        m = annotate(dataset, out, binding)
     except (PrivilegedError, DatasetError) as exc:
         print(f"dustbench privileged: error: {exc}", file=sys.stderr)
         return 2

@@ -11,6 +11,11 @@ instruction and the frames do, with no perception left to learn. A policy traine
 privileged ceiling of the same head and data (bench/diagnose.py). The last channel is 1 on real
 tokens; padding tokens are all zero.
 
+`binding=True` (`observe`, `annotate`) writes a second ceiling between that one and vision: each object's
+colour in place of its role, plus one last token holding the instruction's named colours (the object to act
+on, then where it goes) as one-hots. Positions stay exact, so what is left to learn is the instruction's
+binding alone: which object the named colour picks out.
+
 `annotate` gets the states by replaying each recorded episode in DustBench: the episode's seed and
 task (from its source file `<task>_<seed>.mcap`) lay out the scene, and the recorded actions are
 executed one per control step. The replayed robot state is checked against the recorded one at every
@@ -26,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dustdata.sim.dustbench.scene import COLOURS as PALETTE
 from dustdata.sim.dustbench.tasks import TASK_LIST, free_qpos, joint_q, yaw_of
 
 KINDS = ("cube", "bowl", "drawer", "block", "zone", "button")
@@ -36,6 +42,15 @@ CENTRE = np.array([0.45, 0.0, 0.0])
 FEATURES = (*(f"task:{t}" for t in TASK_NAMES), *(f"kind:{k}" for k in KINDS), *(f"role:{r}" for r in ROLES),
             "x_dm", "y_dm", "z_dm", "sin_yaw", "cos_yaw", "joint", "valid")
 DIM = len(FEATURES)
+COLOURS = tuple(PALETTE)
+# `binding`: the same objects with their colour instead of their role, and one more token, the instruction's
+# named colours (slot 0: the object to act on, slot 1: where it goes), so the head must match a colour named
+# in the instruction to an object's colour: the instruction's binding, with no perception left to learn
+BINDING_FEATURES = (*(f"task:{t}" for t in TASK_NAMES), *(f"kind:{k}" for k in KINDS),
+                    *(f"colour:{c}" for c in COLOURS), "instruction", *(f"named{i}:{c}" for i in (0, 1) for c in COLOURS),
+                    "x_dm", "y_dm", "z_dm", "sin_yaw", "cos_yaw", "joint", "valid")
+BINDING_DIM = len(BINDING_FEATURES)
+BINDING_TOKENS = MAX_OBJECTS + 1
 MEMBER = "privileged.npy"
 TRAVEL = {"drawer": 0.14, "button": 0.01}   # m: what `joint` is a fraction of
 REPLAY_TOL = 2e-3   # m (or closure): the largest gap allowed between a replayed and a recorded state
@@ -87,8 +102,23 @@ def _objects(env) -> list[tuple[str, str, np.ndarray, float, float]]:
     return out
 
 
-def observe(env) -> tuple[np.ndarray, np.ndarray]:
-    """The scene now as (tokens float32 [MAX_OBJECTS, DIM], mask bool [MAX_OBJECTS])."""
+def _colours(env) -> list[str]:
+    """The colour of every object of `_objects(env)`, in its order."""
+    lay, task = env.layout, env.task
+    if task == "pick_place_bowl":
+        return [*lay["cube_colours"], *lay["bowl_colours"]]
+    if task == "stack_cube":
+        return list(lay["cube_colours"])
+    if task == "push_zone":
+        return [*lay["block_colours"], *lay["zone_colours"]]
+    return list(lay["colours"])   # drawers, buttons
+
+
+def observe(env, binding: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The scene now as (tokens float32 [MAX_OBJECTS, DIM], mask bool [MAX_OBJECTS]); with `binding`,
+    [BINDING_TOKENS, BINDING_DIM] of BINDING_FEATURES (colours, no roles, and the instruction's token last)."""
+    if binding:
+        return _observe_binding(env)
     tokens = np.zeros((MAX_OBJECTS, DIM), np.float32)
     task = TASK_NAMES.index(env.task)
     nk, nr = len(TASK_NAMES), len(KINDS)
@@ -104,6 +134,24 @@ def observe(env) -> tuple[np.ndarray, np.ndarray]:
     return tokens, tokens[:, -1] > 0.5
 
 
+def _observe_binding(env) -> tuple[np.ndarray, np.ndarray]:
+    col = {f: i for i, f in enumerate(BINDING_FEATURES)}
+    tokens = np.zeros((BINDING_TOKENS, BINDING_DIM), np.float32)
+    task = col[f"task:{env.task}"]
+    for j, ((kind, _, xyz, yaw, q), colour) in enumerate(zip(_objects(env), _colours(env))):
+        row = tokens[j]
+        row[[task, col[f"kind:{kind}"], col[f"colour:{colour}"]]] = 1
+        row[col["x_dm"]:col["z_dm"] + 1] = (np.asarray(xyz) - CENTRE) * 10
+        row[col["sin_yaw"]], row[col["cos_yaw"]] = math.sin(yaw), math.cos(yaw)
+        row[col["joint"]] = q / TRAVEL.get(kind, 1.0)
+        row[-1] = 1
+    named = tokens[-1]   # the instruction: its colour words in order (target, then goal)
+    named[[task, col["instruction"], col["valid"]]] = 1
+    for i, colour in enumerate(list(env.layout["words"].values())[:2]):
+        named[col[f"named{i}:{colour}"]] = 1
+    return tokens, tokens[:, -1] > 0.5
+
+
 SOURCE = re.compile(r"(?P<task>[a-z_]+)_(?P<seed>\d+)\.mcap$")
 
 
@@ -115,8 +163,8 @@ def episode_source(source: str) -> tuple[str, int]:
     return m["task"], int(m["seed"])
 
 
-def replay(task: str, embodiment: str, seed: int, states: np.ndarray, actions: np.ndarray, where: str = ""
-           ) -> tuple[np.ndarray, np.ndarray]:
+def replay(task: str, embodiment: str, seed: int, states: np.ndarray, actions: np.ndarray, where: str = "",
+           binding: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Replay one recorded episode (states [T, d_s], actions [T, d_a]: the ones taken at each step) ->
     the privileged tokens [T, MAX_OBJECTS, DIM] and masks [T, MAX_OBJECTS] seen at each step."""
     from dustdata.sim.dustbench.env import make_env
@@ -130,7 +178,7 @@ def replay(task: str, embodiment: str, seed: int, states: np.ndarray, actions: n
             if gap > REPLAY_TOL:
                 raise PrivilegedError(f"{where}: step {t}: the replayed state differs from the recorded one by "
                                       f"{gap:.4f} (tolerance {REPLAY_TOL}); the recording does not replay here")
-            tok, mask = observe(env)
+            tok, mask = observe(env, binding)
             tokens.append(tok)
             masks.append(mask)
             env.step(actions[t], render=False)
@@ -139,8 +187,9 @@ def replay(task: str, embodiment: str, seed: int, states: np.ndarray, actions: n
     return np.stack(tokens), np.stack(masks)
 
 
-def annotate(dataset, out) -> dict:
-    """Write `dataset` again into `out` with `{key}.privileged.npy` (float16 [MAX_OBJECTS, DIM]) per sample."""
+def annotate(dataset, out, binding: bool = False) -> dict:
+    """Write `dataset` again into `out` with `{key}.privileged.npy` (float16 [MAX_OBJECTS, DIM]) per sample;
+    with `binding`, the colour-and-instruction tokens instead (float16 [BINDING_TOKENS, BINDING_DIM])."""
     from dustdata.samples import decode_npy, encode_npy
     from dustdata.shards.manifest import read_episodes
     from dustdata.shards.rewrite import add_members
@@ -161,11 +210,13 @@ def annotate(dataset, out) -> dict:
             states = np.stack([decode_npy(samples[j][1]["state.npy"]) for j in idx])
             actions = np.stack([decode_npy(samples[j][1]["action.npy"])[0] for j in idx])
             tokens, _ = replay(task, metas[idx[0]]["embodiment"], seed, states, actions,
-                               where=f"{dataset}: episode {episode} ({Path(row['source']).name})")
+                               where=f"{dataset}: episode {episode} ({Path(row['source']).name})", binding=binding)
             for j, tok in zip(idx, tokens):
                 out_members[j] = {MEMBER: encode_npy(tok.astype(np.float16))}
         return out_members
 
-    info = {"source": "dustbench", "tokens": MAX_OBJECTS, "dim": DIM, "features": list(FEATURES)}
+    info = {"source": "dustbench", "tokens": MAX_OBJECTS, "dim": DIM, "features": list(FEATURES)} if not binding \
+        else {"source": "dustbench", "tokens": BINDING_TOKENS, "dim": BINDING_DIM, "features": list(BINDING_FEATURES),
+              "binding": True}
     return add_members(dataset, out, members, manifest_update={"privileged": info},
                        desc="replaying for privileged state")

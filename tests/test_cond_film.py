@@ -1,0 +1,107 @@
+"""cond_film: the condition's frame tokens FiLM'd by the instruction (encoders.CondFiLM), end to end (the
+module, every model's gradient, the trainer's refusal without text, init_from a run without it, the Policy)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dust_model import build as build_model, preset
+from dust_model.encoders import CondFiLM
+from dustdata.samples import decode_jpeg
+from pipelines.condition import ConditionLayout, build_condition
+from pipelines.config import load
+from pipelines.policy import Policy
+from pipelines.train import Trainer
+from test_pipeline_data import build, members
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return build(tmp_path_factory.mktemp("film") / "franka", episodes=2, frames=12)
+
+
+def layout(cfg) -> ConditionLayout:
+    """Two cameras, two text tokens, laid out as the loader does for cfg's vision_dim and cond_dim."""
+    lay = ConditionLayout(("a", "b"), vision_dim=cfg.vision_dim, text_dim=cfg.cond_dim - cfg.vision_dim - 3, grid=4,
+                          max_text_tokens=2)
+    assert lay.dim == cfg.cond_dim
+    return lay
+
+
+def condition(lay: ConditionLayout, text: np.ndarray, b: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    frames = {cam: rng.normal(size=(lay.vision_tokens, lay.vision_dim)).astype(np.float32) for cam in lay.cameras}
+    cond, mask = build_condition(frames, text, np.ones(len(text), bool), lay)
+    return torch.tensor(cond)[None].expand(b, -1, -1).contiguous(), torch.tensor(mask)[None].expand(b, -1)
+
+
+def test_film_starts_as_the_identity_then_moves_frame_tokens_only_by_the_instruction():
+    cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_film_sources=3)
+    lay = layout(cfg)
+    film = CondFiLM(cfg)
+    assert film.text == (8, 8 + 10)
+    words = np.random.default_rng(1).normal(size=(2, 10)).astype(np.float32)
+    raw, mask = condition(lay, words, 2)
+    out = torch.randn(2, lay.tokens, cfg.cond_out)
+    torch.testing.assert_close(film(raw, mask, out), out)   # zero-initialized
+    with torch.no_grad():
+        film.map.weight.normal_()
+    a = film(raw, mask, out)
+    frames = slice(0, 2 * lay.vision_tokens)
+    assert not torch.allclose(a[:, frames], out[:, frames])
+    torch.testing.assert_close(a[:, frames.stop:], out[:, frames.stop:])   # the text tokens pass unchanged
+    # the mean of the real text tokens' channels is what it reads: another instruction, another FiLM
+    other, _ = condition(lay, -words, 2)
+    assert not torch.allclose(film(other, mask, out)[:, frames], a[:, frames])
+    # a camera the sample lacks stays padding
+    gone = mask.clone()
+    gone[:, lay.vision_tokens:2 * lay.vision_tokens] = False
+    raw_gone = raw * gone[..., None]
+    b = film(raw_gone, gone, out * gone[..., None])
+    assert not b[:, lay.vision_tokens:2 * lay.vision_tokens].any()
+    with pytest.raises(ValueError, match="cond_film needs a frame source and text channels"):
+        CondFiLM(preset("tiny", vision_dim=8, cond_dim=8 + 3, cond_film_sources=3))
+
+
+def test_every_model_learns_its_film_from_the_loss():
+    cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_film_sources=3)
+    lay = layout(cfg)
+    cond, mask = condition(lay, np.random.default_rng(2).normal(size=(2, 10)).astype(np.float32), 3)
+    batch = {"cond": cond, "cond_mask": mask, "state": torch.randn(3, cfg.state_dim),
+             "state_mask": torch.ones(3, cfg.state_dim, dtype=torch.bool),
+             "action": torch.randn(3, cfg.chunk, cfg.action_dim),
+             "action_mask": torch.ones(3, cfg.chunk, cfg.action_dim, dtype=torch.bool),
+             "future": torch.randn(3, cfg.vision_tokens, cfg.vision_dim), "future_mask": torch.ones(3, dtype=torch.bool),
+             "embodiment": torch.zeros(3, dtype=torch.long)}
+    for name in ("dust", "groot_dit", "flare"):
+        torch.manual_seed(0)
+        model = build_model(name, cfg)
+        w0 = model.enc.cond_film.map.weight.detach().clone()
+        opt = torch.optim.Adam(model.parameters(), 1e-2)
+        for step in range(3):   # AdaLN-Zero gates start closed: the condition's gradient flows from step 2 on
+            loss = model.loss(batch, torch.Generator().manual_seed(step))[0]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        assert not torch.equal(model.enc.cond_film.map.weight, w0), name
+
+
+def test_a_film_run_trains_acts_and_starts_its_film_fresh_from_a_run_without_one(data, tmp_path):
+    base = {"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}]}
+    Trainer(load(base={**base, "out": str(tmp_path / "plain")})).fit()
+    Trainer(load(base={**base, "out": str(tmp_path / "film"), "cond_film": True})).fit()
+    policy = Policy.load(tmp_path / "film")
+    assert policy.cfg.cond_film_sources == len(policy.cameras) + 1
+    key, m = next(iter(members(data).items()))
+    images = {cam: decode_jpeg(m[f"{cam}.jpg"]) for cam in policy.cameras}
+    chunk = policy.act(images, np.zeros(8, np.float32), "pick up the cube")
+    assert chunk.shape == (policy.chunk, 8) and np.isfinite(chunk).all()
+    # init_from a run without FiLM: every weight it has loads, the FiLM starts at zero (the identity)
+    t = Trainer(load(base={**base, "out": str(tmp_path / "ft"), "cond_film": True, "init_from": str(tmp_path / "plain")}))
+    head, got = Policy.load(tmp_path / "plain").model.state_dict(), t.model.state_dict()
+    assert all(torch.equal(got[k], v) for k, v in head.items())
+    assert not got["enc.cond_film.map.weight"].any()
+    # the other way round the head differs: refused, with the key
+    with pytest.raises(Exception, match="cond_film_sources"):
+        Trainer(load(base={**base, "out": str(tmp_path / "back"), "init_from": str(tmp_path / "film")}))
