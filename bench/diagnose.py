@@ -66,6 +66,7 @@ PRECISION_CM = (1.0, 2.0, 4.0, 6.0)
 # (noise: the horizons run with one initial noise per episode)
 REPLAN = {"horizons": (1, 8), "ensembles": (0.0, 0.5), "noise": (4, 8)}
 HELD_OUT_SEED = 30_000
+HANDOVER = 4   # stage `which`: the expert drives the first control steps of every episode, then the vision policy
 LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
 TOWER_FIT = {"steps": 1500, "batch_size": 64}   # dustdata tower fit's defaults otherwise (128 wide, 4 layers)
 # One change each against `base` (the reproduction's recipe), the same for every model: name -> (tower, config).
@@ -102,10 +103,15 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             # vision policies reach an object, but the named one at chance (note 24); FiLM gives the colour word a
             # direct, multiplicative say over every frame token
             "budget_film100": ("tiny", {"ema": 0.999, "demos": 100, "cond_film": True}),
+            # ... the action loss weighted by what the state alone leaves unexplained (`keyframe_weight`, power 1:
+            # pipelines/keyframes.py): the policy continues toward whatever object it set off to (note 25), so the
+            # few samples where the instruction decides get a larger share of the loss
+            "budget_keyframe100": ("tiny", {"ema": 0.999, "demos": 100, "keyframe_weight": 1.0}),
             # stage `binding` (privileged only): exact positions, each object's colour instead of its role, and the
             # instruction's named colours as a token: what is left to learn is which object the instruction names
             "binding": ("tiny", {"scene": "binding"})}
-BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learned100", "budget_film100")
+BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learned100", "budget_film100",
+                   "budget_keyframe100")
 
 
 def frames_label(variant: str) -> str:
@@ -775,29 +781,32 @@ def report(out: Path, args, seeds: list[int]) -> str:
     return text
 
 
-def which_runs(out: Path) -> list[Path]:
-    """Stage `which`'s runs: the privileged reference of section 8 and the binding ceiling, then every budget run
-    on vision."""
+def which_runs(out: Path, variants: list[str]) -> list[Path]:
+    """Stage `which`'s runs: the privileged reference of section 8 and the binding ceiling, then the budget runs
+    of `variants` on vision."""
     runs = [run_dir(out, "dust", "privileged", 0), run_dir(out, "dust", "privileged", 0, "binding")] \
-        + [run_dir(out, "dust", "vision", 0, v) for v in BUDGET_VARIANTS]
+        + [run_dir(out, "dust", "vision", 0, v) for v in variants]
     return [r for r in runs if (r / "summary.json").exists()]
 
 
-def which_file(out: Path, run: Path) -> Path:
-    """Where stage `which` writes a run's result: under its EMA weights where it kept them, else its raw ones."""
+def which_file(out: Path, run: Path, expert_steps: int = 0) -> Path:
+    """Where stage `which` writes a run's result: under its EMA weights where it kept them, else its raw ones
+    (`-expert4`: the expert drove the first 4 steps)."""
     ema = json.loads((run / "run.json").read_text())["config"].get("ema", 0)
-    return out / "eval" / run.name / "which" / ("ema" if ema else "raw") / "which.json"
+    return (out / "eval" / run.name / "which" / (("ema" if ema else "raw") + (f"-expert{expert_steps}" if expert_steps
+                                                                               else "")) / "which.json")
 
 
-def which_stage(out: Path, run: Path, episodes: int) -> None:
+def which_stage(out: Path, run: Path, episodes: int, expert_steps: int = 0) -> None:
     """Stage `which` for one run (its EMA weights where it kept them): bench/which_object.py on every task."""
     from which_object import which
 
-    res = which_file(out, run)
+    res = which_file(out, run, expert_steps)
     if not res.exists():
-        print(f"\n== which object: {run.name}", flush=True)
-        weights = res.parent.name
-        save(res, which(run, weights, episodes=episodes, log=lambda line: print(line, flush=True)))
+        print(f"\n== which object: {run.name} (expert steps {expert_steps})", flush=True)
+        weights = res.parent.name.split("-")[0]
+        save(res, which(run, weights, episodes=episodes, expert_steps=expert_steps,
+                        log=lambda line: print(line, flush=True)))
 
 
 def which_table(out: Path, args) -> list[str]:
@@ -811,7 +820,9 @@ def which_table(out: Path, args) -> list[str]:
              "Per task, the episodes whose gripper came within 4 cm (xy) of the named object (`t`), of another "
              "candidate of the same kind (`o`: another cube, drawer, block or button; a pick counts until its fingers "
              "first close), or of none (`n`), and the successes (`s`). Where the policy reaches an object, `t / (t + o)` "
-             "is how often it is the named one: chance is 1/3 for three cubes or buttons, 1/2 for two drawers or blocks.",
+             "is how often it is the named one: chance is 1/3 for three cubes or buttons, 1/2 for two drawers or blocks. "
+             f"`-expert{HANDOVER}`: the scripted expert drove the first {HANDOVER} control steps (0.4 s; it has set off "
+             "toward the named object, ~5 cm, without reaching it), then the policy.",
              "", "| run | weights | " + " | ".join(f"{t} t/o/n (s)" for t in TASKS) + " | named among reached |",
              "|---|---|" + "---|" * (len(TASKS) + 1)]
     for f in found:
@@ -916,9 +927,10 @@ def main() -> int:
             closed_loop(args.out, run, args.episodes)
             report(args.out, args, seeds)
         if "which" in stages:   # eval only: which object the gripper goes to (the named one, another, none)
-            for run in which_runs(args.out):
-                which_stage(args.out, run, args.episodes)
-                report(args.out, args, seeds)
+            for run in which_runs(args.out, args.budget_variants.split(",")):
+                for steps in (0, HANDOVER) if "-vision-" in run.name else (0,):
+                    which_stage(args.out, run, args.episodes, steps)
+                    report(args.out, args, seeds)
         if "replan" in stages:   # eval only: a budget run re-planned more or less often, and ensembled
             for variant in args.budget_variants.split(","):
                 run = run_dir(args.out, "dust", "vision", 0, variant)

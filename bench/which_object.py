@@ -47,17 +47,27 @@ def candidates(env) -> tuple[np.ndarray, int]:
     return xy, [role for role, _ in objs].index("target")
 
 
-def episode(rollouts, task: str, seed: int, setting) -> dict:
+def episode(rollouts, task: str, seed: int, setting, expert_steps: int = 0) -> dict:
     env, obs = rollouts.start(task, seed, render=True)
     xy0, target = candidates(env)
     best = np.full(len(xy0), np.inf)
     done, info, steps, grasped = False, {"success": False}, 0, False
     picks = task in PICKS
+    expert = None
+    if expert_steps:   # the scripted expert drives the first steps (it has chosen the named object), then the policy
+        from pipelines.evaluate import ExpertPolicy
+
+        expert = ExpertPolicy()
+        expert.reset(seed)
+        expert.bind(env)
     while not done:
-        chunk = rollouts.act(obs, setting, env)
-        for i, action in enumerate(chunk[:rollouts.h]):
-            obs, done, info = env.step(action, render=i == rollouts.h - 1)
-            steps += 1
+        if steps < expert_steps:   # the expert is closed-loop: one action, re-queried every step
+            actions = expert.act(None, obs["state"], obs["instruction"], embodiment=rollouts.embodiment)[:1]
+        else:
+            actions = rollouts.act(obs, setting, env)[:rollouts.h]
+        for i, action in enumerate(actions):
+            steps += 1   # frames are rendered where the policy looks next
+            obs, done, info = env.step(action, render=i == len(actions) - 1 and steps >= expert_steps)
             if not grasped:   # a pick's approach: until the fingers first close (a stack then goes to its goal cube)
                 tcp = env.robot.tcp(env.data)
                 best = np.minimum(best, np.linalg.norm(candidates(env)[0] - tcp[:2], axis=1))
@@ -69,9 +79,11 @@ def episode(rollouts, task: str, seed: int, setting) -> dict:
 
 
 def which(policy_spec, weights: str = "auto", tasks=tuple(CANDIDATES), episodes: int = 10, seed_set: int = 0,
-          reach_cm: float = 4.0, log=None) -> dict:
+          reach_cm: float = 4.0, expert_steps: int = 0, log=None) -> dict:
     """Every task's episodes (the evaluator's seeds, its default exec horizon k // 2, N_A = 4, q = 1) ->
-    {"tasks": {task: {"target", "other", "none", "successes", "episodes": [per-episode records]}}, ...}."""
+    {"tasks": {task: {"target", "other", "none", "successes", "episodes": [per-episode records]}}, ...}; with
+    expert_steps the scripted expert acts the first steps of every episode (a hand-over: the expert has set off
+    toward the named object, the policy goes on from there)."""
     from pipelines.evaluate import Rollouts, Setting, episode_seed, load_policy, resolve
 
     spec, info = resolve(str(policy_spec))
@@ -80,9 +92,9 @@ def which(policy_spec, weights: str = "auto", tasks=tuple(CANDIDATES), episodes:
     rollouts = Rollouts(policy, "dustbench_cartesian", 96, 4, 1 if expert else max(1, policy.chunk // 2))
     setting = Setting("joint", 1)
     report = {"policy": str(policy_spec), "checkpoint": info.get("checkpoint"), "weights": weights,
-              "reach_cm": reach_cm, "tasks": {}}
+              "reach_cm": reach_cm, "expert_steps": expert_steps, "tasks": {}}
     for task in tasks:
-        rows = [episode(rollouts, task, episode_seed(seed_set, task, e), setting) for e in range(episodes)]
+        rows = [episode(rollouts, task, episode_seed(seed_set, task, e), setting, expert_steps) for e in range(episodes)]
         count = {"target": 0, "other": 0, "none": 0}
         for r in rows:
             r["went"] = "none" if r["closest_cm"] > reach_cm else "target" if r["closest"] == r["target"] else "other"
@@ -101,10 +113,12 @@ def main() -> int:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed-set", type=int, default=0)
     p.add_argument("--reach", type=float, default=4.0, help="cm: how near the gripper must come to count as reaching")
+    p.add_argument("--expert-steps", type=int, default=0, help="the scripted expert acts the first N control steps "
+                   "of every episode, then the policy (0: the policy throughout)")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args()
     report = which(args.policy, args.weights, args.tasks.split(","), args.episodes, args.seed_set, args.reach,
-                   log=lambda line: print(line, file=sys.stderr, flush=True))
+                   args.expert_steps, log=lambda line: print(line, file=sys.stderr, flush=True))
     summary = {t: {k: v for k, v in r.items() if k != "episodes"} for t, r in report["tasks"].items()}
     print(json.dumps(summary))
     if args.out:

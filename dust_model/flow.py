@@ -23,9 +23,14 @@ def noised(x: torch.Tensor, tau: torch.Tensor, eps: torch.Tensor) -> torch.Tenso
     return t * x + (1 - t) * eps
 
 
-def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean squared error over the True elements of mask (broadcast to pred); 0 when there are none."""
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+               weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean squared error over the True elements of mask (broadcast to pred); 0 when there are none. With
+    `weight` [B], a per-sample weighted mean (the batch's keyframe weights)."""
     mask = mask.expand_as(pred).to(pred.dtype)
+    if weight is not None:
+        mask = mask * weight.to(pred.dtype).view(-1, *[1] * (pred.dim() - 1))
+        return ((pred.float() - target.float()) ** 2 * mask).sum() / mask.sum().clamp(min=1e-6)
     return ((pred.float() - target.float()) ** 2 * mask).sum() / mask.sum().clamp(min=1)
 
 
@@ -48,7 +53,7 @@ def dual_loss(model, batch: dict, joint: bool = False, lambda_wm: float = 1.0, s
     tau_o = torch.where(batch["future_mask"], tau_o, torch.zeros_like(tau_o))
     eps_a, eps_o = randn_like(action, generator), randn_like(future, generator)
     v_a, v_o = model.velocity(batch, noised(action, tau_a, eps_a), tau_a, noised(future, tau_o, eps_o), tau_o)
-    l_a = masked_mse(v_a, action - eps_a, batch["action_mask"])
+    l_a = masked_mse(v_a, action - eps_a, batch["action_mask"], batch.get("weight"))
     l_wm = masked_mse(v_o, future - eps_o, batch["future_mask"][:, None, None])
     return l_a + lambda_wm * l_wm, {"action": l_a.detach(), "wm": l_wm.detach()}
 
@@ -60,4 +65,4 @@ def action_loss(model, batch: dict, s: float = 0.999, generator: torch.Generator
     tau = torch.where(has_action(batch), tau, torch.zeros_like(tau))
     eps = randn_like(action, generator)
     v_a, extras = model.velocity(batch, noised(action, tau, eps), tau)
-    return masked_mse(v_a, action - eps, batch["action_mask"]), extras
+    return masked_mse(v_a, action - eps, batch["action_mask"], batch.get("weight")), extras

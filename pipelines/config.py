@@ -57,6 +57,8 @@ class TrainConfig:
     frame_shift: int = 4                           # learned: random-shift augmentation in pixels (0: none)
     frame_film: bool = False                       # learned: FiLM the encoder by the instruction (RT-1, BC-Z)
     cond_film: bool = False                        # FiLM every frame token of the condition by the instruction
+    keyframe_weight: float = 0.0                   # weight the action loss by what the state leaves unexplained,
+                                                   # to this power (pipelines/keyframes.py; 0: uniform)
     vlm: str = ""                                  # vlm_live: the frozen VLM's local folder (vlm:DIR or DIR)
     vlm_layer: int = 0                             # vlm_live: its LLM layer (1..N, negative from the end; 0: N // 2)
     trust_remote_code: bool = False                # vlm_live: run the VLM folder's own model code

@@ -154,6 +154,15 @@ class Trainer:
         self.loader = make_loader(self.spec, cfg.batch_size, num_workers=cfg.num_workers, seed=cfg.seed,
                                   rank=self.rank, world_size=self.world, shuffle=cfg.shuffle, resume=data_state)
         self.loss_module = LossModule(self.model)
+        self.keyframes, self.keyframe_summary = None, None
+        if cfg.keyframe_weight > 0:
+            from pipelines.keyframes import keyframe_weights
+
+            paths = [p for entry in cfg.data for p in ([entry["path"]] if isinstance(entry["path"], str) else entry["path"])]
+            try:
+                self.keyframes, self.keyframe_summary = keyframe_weights(paths, cfg.keyframe_weight)
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from None
         if self.world > 1:
             self.loss_module = torch.nn.parallel.DistributedDataParallel(
                 self.loss_module, device_ids=[self.device.index] if self.device.type == "cuda" else None)
@@ -227,6 +236,8 @@ class Trainer:
         raw = next(it)
         wait = time.perf_counter() - t
         batch = {k: (v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in raw.items()}
+        if self.keyframes is not None:   # each sample's action-loss weight (pipelines/keyframes.py)
+            batch["weight"] = torch.tensor([self.keyframes.get(k, 1.0) for k in batch["keys"]], device=self.device)
         if self.cfg.stage == "pretrain":
             batch["action_mask"] = torch.zeros_like(batch["action_mask"])
         return batch, wait
@@ -338,6 +349,8 @@ class Trainer:
                "model": self.cfg.model, "model_config": self.model_cfg.to_dict(),
                "parameters": parameter_count(self.model), "world_size": self.world,
                "torch": torch.__version__, "device": str(self.device)}
+        if self.keyframe_summary is not None:
+            run["keyframes"] = self.keyframe_summary
         (self.out / "run.json").write_text(json.dumps(run, indent=1, default=str))
 
     def _trim_metrics(self) -> None:

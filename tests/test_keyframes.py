@@ -1,0 +1,75 @@
+"""keyframe_weight: the action loss weighted by what a sample's state leaves unexplained (pipelines/keyframes.py)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dust_model.flow import masked_mse
+from pipelines.config import ConfigError, load
+from pipelines.keyframes import _errors, keyframe_weights
+from pipelines.train import Trainer
+from test_pipeline_data import build, members
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return build(tmp_path_factory.mktemp("keyframes") / "franka", episodes=3, frames=10)
+
+
+def test_a_choice_the_state_cannot_tell_weighs_more_than_a_continuation_it_can():
+    # 8 episodes that all start from the same state and go left or right: at t = 0 the state says nothing of
+    # the direction; from t = 1 on the state (already left or right) gives it away
+    rng = np.random.default_rng(0)
+    states, actions, episodes = [], [], []
+    for e in range(8):
+        side = 1.0 if e % 2 else -1.0
+        for t in range(6):
+            states.append([side * 0.1 * t + rng.normal(0, 1e-3), 0.0])
+            actions.append([side, side])
+            episodes.append(e)
+    err = _errors(np.array(states, np.float32), np.array(actions, np.float32), np.array(episodes), k=3)
+    t = np.tile(np.arange(6), 8)
+    assert err[t == 0].min() > 10 * err[t > 0].max()
+    # neighbours come from other episodes: one episode alone has none to copy
+    with pytest.raises(ValueError, match="at least two episodes"):
+        _errors(np.zeros((3, 2), np.float32), np.zeros((3, 2), np.float32), np.zeros(3, np.int64), k=2)
+
+
+def test_weights_cover_every_sample_average_one_and_are_uniform_at_power_zero(data):
+    w, summary = keyframe_weights([data], power=1.0, k=4)
+    assert set(w) == set(members(data)) and summary["samples"] == len(w)
+    assert np.mean(list(w.values())) == pytest.approx(1.0) and min(w.values()) >= 0
+    assert set(summary["mean_by_t"]) <= {str(t) for t in range(10)}
+    flat, _ = keyframe_weights([data], power=0.0, k=4)
+    assert all(v == pytest.approx(1.0) for v in flat.values())
+    with pytest.raises(ValueError, match="occurs in two datasets"):
+        keyframe_weights([data, data], power=1.0)
+    with pytest.raises(ValueError, match=">= 0"):
+        keyframe_weights([data], power=-1.0)
+
+
+def test_the_weighted_loss_is_the_per_sample_weighted_mean():
+    pred, target = torch.randn(3, 4, 2), torch.randn(3, 4, 2)
+    mask = torch.ones(3, 4, 2, dtype=torch.bool)
+    w = torch.tensor([1.0, 0.0, 3.0])
+    per = ((pred - target) ** 2).mean((1, 2))
+    torch.testing.assert_close(masked_mse(pred, target, mask, w), (per * w).sum() / w.sum())
+    torch.testing.assert_close(masked_mse(pred, target, mask, torch.ones(3)), masked_mse(pred, target, mask))
+
+
+def test_a_keyframe_run_feeds_each_batch_its_weights_and_records_them(data, tmp_path):
+    base = {"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}]}
+    t = Trainer(load(base={**base, "out": str(tmp_path / "run"), "keyframe_weight": 1.0}))
+    batch, _ = t._batch(iter(t.loader))
+    np.testing.assert_allclose(batch["weight"].numpy(), [t.keyframes[k] for k in batch["keys"]], rtol=1e-6)
+    t.fit()
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert run["config"]["keyframe_weight"] == 1.0 and run["keyframes"]["samples"] == len(members(data))
+    plain = Trainer(load(base={**base, "out": str(tmp_path / "plain")}))
+    assert plain.keyframes is None and "weight" not in plain._batch(iter(plain.loader))[0]
+    with pytest.raises(ConfigError, match="occurs in two datasets"):
+        Trainer(load(base={**base, "out": str(tmp_path / "twice"), "keyframe_weight": 1.0,
+                           "data": [{"path": str(data)}, {"path": str(data)}]}))
