@@ -109,7 +109,15 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "budget_keyframe100": ("tiny", {"ema": 0.999, "demos": 100, "keyframe_weight": 1.0}),
             # stage `binding` (privileged only): exact positions, each object's colour instead of its role, and the
             # instruction's named colours as a token: what is left to learn is which object the instruction names
-            "binding": ("tiny", {"scene": "binding"})}
+            "binding": ("tiny", {"scene": "binding"}),
+            # ... with the keyframe-weighted action loss (`budget_keyframe100`'s change, alone)
+            "binding_keyframe": ("tiny", {"scene": "binding", "keyframe_weight": 1.0}),
+            # ... on 100 demos per task (4x the choices to learn the binding from)
+            "binding_demos100": ("tiny", {"scene": "binding", "demos": 100}),
+            # ... with two self-attention layers over the condition (`fuse2`'s change): an object token can attend
+            # to the instruction's token and match its colour there, in one layer, before the head reads either
+            "binding_fuse2": ("tiny", {"scene": "binding", "arch": {"cond_layers": 2, "cond_width": 128}})}
+BINDING_VARIANTS = ("binding", "binding_keyframe", "binding_fuse2", "binding_demos100")   # stage `binding`, in order
 BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learned100", "budget_film100",
                    "budget_keyframe100")
 
@@ -264,14 +272,16 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
         d = tower_data(out, d, tower)
         base = tomllib.loads((CONFIGS / "demo_joint.toml").read_text())
         path = [str(d["robot-priv"] if condition == "privileged" else d["robot"])]
-        if change.get("scene") == "binding":   # the colour-and-instruction scene tokens (section 10)
-            change = {k: v for k, v in change.items() if k != "scene"}
+        bind = change.get("scene") == "binding"   # the colour-and-instruction scene tokens (section 10)
+        change = {k: v for k, v in change.items() if k != "scene"}
+        if bind:
             path = [str(privileged(d["robot"], out / "data" / "robot-bind", binding=True))]
         if "demos" in change:   # the extra demos, recorded from the seeds after the first 25
-            change = dict(change)
             extra = change.pop("demos") - FULL.robot_episodes
             more = prepare(out, FULL, {"robot_more": Source("mcap", ROBOT, extra, FULL.robot_episodes)})["robot_more"]
-            path.append(str(privileged(more, out / "data" / "robot_more-priv") if condition == "privileged" else more))
+            if condition == "privileged":
+                more = privileged(more, out / "data" / f"robot_more-{'bind' if bind else 'priv'}", binding=bind)
+            path.append(str(more))
         if change.get("action_frame") == "relative":   # datasets prepared before stats.json had the relative frame
             for root in path:
                 ensure_relative_stats(Path(root))
@@ -759,7 +769,10 @@ def report(out: Path, args, seeds: list[int]) -> str:
         lines.append("")
     lines += which_table(out, args)
     ceil = [(name, json.loads(res.read_text())["settings"][0]) for name, variant in
-            (("roles (section 8's reference)", "base"), ("colours + the instruction's colours (binding)", "binding"))
+            (("roles (section 8's reference)", "base"), ("colours + the instruction's colours (binding)", "binding"),
+             ("binding, keyframe-weighted loss", "binding_keyframe"),
+             ("binding, 2 self-attention layers over the condition", "binding_fuse2"),
+             ("binding, 100 demos per task", "binding_demos100"))
             if (res := out / "eval" / run_dir(out, "dust", "privileged", 0, variant).name / "results.json").exists()]
     if len(ceil) > 1:
         lines += ["## 10. The binding ceiling (privileged `dust`, seed 0, the same demos and steps)", "",
@@ -923,9 +936,10 @@ def main() -> int:
             precision(args.out, d, run, args.episodes)
             report(args.out, args, seeds)
         if "binding" in stages:   # the binding ceiling: privileged positions, the named object to find by colour
-            run = train(args.out, d, "dust", "privileged", 0, args.steps, "binding")
-            closed_loop(args.out, run, args.episodes)
-            report(args.out, args, seeds)
+            for variant in BINDING_VARIANTS:
+                run = train(args.out, d, "dust", "privileged", 0, args.steps, variant)
+                closed_loop(args.out, run, args.episodes)
+                report(args.out, args, seeds)
         if "which" in stages:   # eval only: which object the gripper goes to (the named one, another, none)
             for run in which_runs(args.out, args.budget_variants.split(",")):
                 for steps in (0, HANDOVER) if "-vision-" in run.name else (0,):
