@@ -107,6 +107,11 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             # pipelines/keyframes.py): the policy continues toward whatever object it set off to (note 25), so the
             # few samples where the instruction decides get a larger share of the loss
             "budget_keyframe100": ("tiny", {"ema": 0.999, "demos": 100, "keyframe_weight": 1.0}),
+            # the binding ceiling (stage `binding`'s scene tokens, privileged only) at the budget, with the EMA
+            "budget_binding": ("tiny", {"ema": 0.999, "scene": "binding"}),
+            # ... with `binding_fuse2`'s two self-attention layers over the condition
+            "budget_binding_fuse2": ("tiny", {"ema": 0.999, "scene": "binding",
+                                              "arch": {"cond_layers": 2, "cond_width": 128}}),
             # stage `binding` (privileged only): exact positions, each object's colour instead of its role, and the
             # instruction's named colours as a token: what is left to learn is which object the instruction names
             "binding": ("tiny", {"scene": "binding"}),
@@ -119,7 +124,7 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "binding_fuse2": ("tiny", {"scene": "binding", "arch": {"cond_layers": 2, "cond_width": 128}})}
 BINDING_VARIANTS = ("binding", "binding_keyframe", "binding_fuse2", "binding_demos100")   # stage `binding`, in order
 BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learned100", "budget_film100",
-                   "budget_keyframe100")
+                   "budget_keyframe100", "budget_binding", "budget_binding_fuse2")
 
 
 def frames_label(variant: str) -> str:
@@ -719,7 +724,8 @@ def report(out: Path, args, seeds: list[int]) -> str:
                   "|---|---|---|---|---|" + "---|" * (len(TASKS) + len(CATEGORIES) + 3)]
         for (m, c, v, w), (run, row) in budget.items():
             wall = (run / "wall_s.txt").read_text().strip() if (run / "wall_s.txt").exists() else ""
-            frames = "" if c == "privileged" else frames_label(v)
+            frames = ("binding: colours + the instruction's colours" if "binding" in v else "roles") \
+                if c == "privileged" else frames_label(v)
             steps = json.loads((run / "summary.json").read_text())["steps"]
             lines.append(f"| {m} | {c} | {frames} | {steps} | {w} | " + " | ".join(pct(row["tasks"][t]) for t in TASKS) + " | "
                          + " | ".join(pct(row["categories"][x]) for x in CATEGORIES) + f" | {pct(row['overall'])} | "
@@ -923,7 +929,9 @@ def main() -> int:
         if "budget" in stages:   # privileged first: its ceiling says what the vision run can reach
             for variant in args.budget_variants.split(","):
                 for cond in args.conditions.split(","):
-                    if variant != "budget" and cond == "privileged":
+                    conditions = CONDITIONS if variant == "budget" else \
+                        ("privileged",) if variant.startswith("budget_binding") else ("vision",)
+                    if cond not in conditions:
                         continue
                     for model in args.models.split(","):
                         run = train(args.out, d, model, cond, 0, args.budget_steps, variant)
