@@ -107,6 +107,9 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             # pipelines/keyframes.py): the policy continues toward whatever object it set off to (note 25), so the
             # few samples where the instruction decides get a larger share of the loss
             "budget_keyframe100": ("tiny", {"ema": 0.999, "demos": 100, "keyframe_weight": 1.0}),
+            # ... the instruction's tokens dropped from 15% of the samples, evaluated plain and with classifier-free
+            # guidance on the instruction (GUIDANCE, EMA weights): `binding_fuse2_cfg`'s change on vision
+            "budget_cfg100": ("tiny", {"ema": 0.999, "demos": 100, "instruction_dropout": 0.15}),
             # the binding ceiling (stage `binding`'s scene tokens, privileged only) at the budget, with the EMA
             "budget_binding": ("tiny", {"ema": 0.999, "scene": "binding"}),
             # ... with `binding_fuse2`'s two self-attention layers over the condition
@@ -121,10 +124,20 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "binding_demos100": ("tiny", {"scene": "binding", "demos": 100}),
             # ... with two self-attention layers over the condition (`fuse2`'s change): an object token can attend
             # to the instruction's token and match its colour there, in one layer, before the head reads either
-            "binding_fuse2": ("tiny", {"scene": "binding", "arch": {"cond_layers": 2, "cond_width": 128}})}
-BINDING_VARIANTS = ("binding", "binding_keyframe", "binding_fuse2", "binding_demos100")   # stage `binding`, in order
+            "binding_fuse2": ("tiny", {"scene": "binding", "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... both: is the binding, once the condition's tokens can meet, limited by the choices seen?
+            "binding_fuse2_demos100": ("tiny", {"scene": "binding", "demos": 100,
+                                                "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... binding_fuse2 with the instruction's token dropped from 15% of the samples, evaluated plain and with
+            # classifier-free guidance on the instruction (GUIDANCE): the head's choice between the candidates is a
+            # small part of its velocity, and guidance scales what the instruction changes
+            "binding_fuse2_cfg": ("tiny", {"scene": "binding", "instruction_dropout": 0.15,
+                                           "arch": {"cond_layers": 2, "cond_width": 128}})}
+BINDING_VARIANTS = ("binding", "binding_keyframe", "binding_fuse2", "binding_demos100",   # stage `binding`, in order
+                    "binding_fuse2_demos100", "binding_fuse2_cfg")
+GUIDANCE = (2.0, 4.0)   # classifier-free guidance weights a run trained with instruction_dropout is also evaluated at
 BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learned100", "budget_film100",
-                   "budget_keyframe100", "budget_binding", "budget_binding_fuse2")
+                   "budget_keyframe100", "budget_binding", "budget_binding_fuse2", "budget_cfg100")
 
 
 def frames_label(variant: str) -> str:
@@ -132,6 +145,7 @@ def frames_label(variant: str) -> str:
     change = VARIANTS[variant][1]
     label = "learned" if change.get("frames") == "learned" else "frozen"
     label += ", FiLM'd by the instruction" if change.get("cond_film") else ""
+    label += f", instruction dropout {change['instruction_dropout']:g}" if change.get("instruction_dropout") else ""
     return label + (f" ({change['demos']} demos per task)" if "demos" in change else "")
 
 
@@ -297,7 +311,19 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
         t0 = time.time()
         Trainer(cfg, resume=True).fit()
         (run / "wall_s.txt").write_text(f"{time.time() - t0:.0f}\n")
+        from report import cpu_model
+
+        (run / "cpu.txt").write_text(cpu_model() + "\n")   # the machine kind the wall time is of
     return run
+
+
+def wall_of(run: Path) -> str:
+    """A run's training wall time in seconds and the CPU it ran on (the AMD EPYC kind trains ~3x slower)."""
+    if not (run / "wall_s.txt").exists():
+        return ""
+    cpu = (run / "cpu.txt").read_text().strip() if (run / "cpu.txt").exists() else ""
+    kind = "AMD EPYC" if "EPYC" in cpu else "Intel Xeon" if "Xeon" in cpu else cpu
+    return (run / "wall_s.txt").read_text().strip() + (f" ({kind})" if kind else "")
 
 
 def ensure_relative_stats(root: Path) -> None:
@@ -308,21 +334,21 @@ def ensure_relative_stats(root: Path) -> None:
 
 
 def closed_loop(out: Path, run: Path, episodes: int, exec_horizon: int | None = None, weights: str = "auto",
-                ensemble: float | None = None, noise: str = "fresh") -> dict:
+                ensemble: float | None = None, noise: str = "fresh", guidance: float = 1.0) -> dict:
     """The run on the evaluation seeds; exec_horizon None is the evaluator's default (k // 2, or 1 with
-    `ensemble`); weights as `dustdata eval --weights` (auto: the EMA when the run kept one); ensemble as
-    `dustdata eval --ensemble`."""
+    `ensemble`); weights as `dustdata eval --weights` (auto: the EMA when the run kept one); ensemble and
+    guidance as `dustdata eval --ensemble` and `--guidance`."""
     from dustdata.sim.dustbench import TASKS
     from pipelines.evaluate import evaluate
 
     res = (out / "eval" / run.name / ("" if exec_horizon is None else f"h{exec_horizon}")
            / ("" if ensemble is None else f"e{ensemble:g}") / ("" if noise == "fresh" else f"noise-{noise}")
-           / ("" if weights == "auto" else weights) / "results.json")
+           / ("" if weights == "auto" else weights) / ("" if guidance == 1 else f"g{guidance:g}") / "results.json")
     if not res.exists():
         print(f"\n== eval {run.name} exec horizon {exec_horizon or 'default'} weights {weights} ensemble {ensemble} "
-              f"noise {noise}", flush=True)
+              f"noise {noise} guidance {guidance:g}", flush=True)
         evaluate(run, tasks=list(TASKS), embodiment=ROBOT, episodes=episodes, seeds=(0,), workers=2, out=res.parent,
-                 exec_horizon=exec_horizon, weights=weights, ensemble=ensemble, noise=noise)
+                 exec_horizon=exec_horizon, weights=weights, ensemble=ensemble, noise=noise, guidance=guidance)
     return json.loads(res.read_text())["settings"][0]
 
 
@@ -572,8 +598,9 @@ def pct(entry: dict) -> str:
     return f"{100 * entry['rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
-KEPT = REPO / "bench" / "diagnosis"   # the small result files of every finished piece, committed (see keep)
-EARLIER = REPO / "bench" / "diagnosis_earlier.md"
+BENCH = REPO / "bench"   # where the kept result files and DIAGNOSIS.md go: this checkout's, or --report-to's
+KEPT = BENCH / "diagnosis"   # the small result files of every finished piece, committed (see keep)
+EARLIER = BENCH / "diagnosis_earlier.md"
 
 
 def keep(out: Path) -> None:
@@ -583,7 +610,7 @@ def keep(out: Path) -> None:
     import shutil
 
     wanted = [*out.glob("diagnose/*.json"), *out.glob("eval/**/results.json"), *out.glob("eval/**/which.json"),
-              *(f for name in ("summary.json", "wall_s.txt") for f in out.glob(f"runs/*/{name}"))]
+              *(f for name in ("summary.json", "wall_s.txt", "cpu.txt") for f in out.glob(f"runs/*/{name}"))]
     for f in wanted:
         dst = KEPT / f.relative_to(out)
         if not dst.exists() or dst.read_bytes() != f.read_bytes():
@@ -603,7 +630,7 @@ def report(out: Path, args, seeds: list[int]) -> str:
     out = KEPT
     diag = out / "diagnose"
     lines = ["# DustBench diagnosis", "",
-             f"Written by `bench/diagnose.py` ({time.strftime('%Y-%m-%d %H:%M')}, CPU: {cpu_model()}). Data: 25 expert "
+             f"Written by `bench/diagnose.py` ({time.strftime('%Y-%m-%d %H:%M')}, report written on {cpu_model()}; each wall time names the CPU it ran on). Data: 25 expert "
              "demos per task (seeds 0..24, the demo's and the reproduction's), 5 held-out demos per task (seeds "
              f"30000..). Training: preset `small`, batch 32, lr 3e-4, {args.steps} steps, from scratch; evaluation: "
              f"seed set 0, {args.episodes} episodes per task, N_A = 4, exec horizon k/2. Success % [95% Wilson].", ""]
@@ -689,7 +716,7 @@ def report(out: Path, args, seeds: list[int]) -> str:
             olj = json.loads(ol.read_text()) if ol.exists() else {}
             mse = f"{olj['mse']:.4f}" if olj else ""
             rolled = f"{olj['mse_rolled']:.4f}" if "mse_rolled" in olj else ""
-            wall = (run / "wall_s.txt").read_text().strip() if (run / "wall_s.txt").exists() else ""
+            wall = wall_of(run)
             tower, change = VARIANTS[v]
             lines.append(f"| {v} | {tower} | {json.dumps(change) if change else '(reproduction)'} | "
                          + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} | "
@@ -708,7 +735,7 @@ def report(out: Path, args, seeds: list[int]) -> str:
                              + f" | {pct(row['overall'])} | {row['act_calls']} |")
         lines.append("")
     budget = {(m, c, v, w): (run, json.loads(res.read_text())["settings"][0]) for v in BUDGET_VARIANTS
-              for m in MODELS for c in CONDITIONS for w in ("raw", "ema")
+              for m in MODELS for c in CONDITIONS for w in ("raw", "ema", *(f"ema/g{g:g}" for g in GUIDANCE))
               if (res := out / "eval" / (run := run_dir(out, m, c, 0, v)).name / w / "results.json").exists()}
     if budget:
         lines += ["## 6. The 30-minute budget (seed 0)", "",
@@ -723,11 +750,12 @@ def report(out: Path, args, seeds: list[int]) -> str:
                   + " | overall | train action loss (last 20%) | train wall (s) |",
                   "|---|---|---|---|---|" + "---|" * (len(TASKS) + len(CATEGORIES) + 3)]
         for (m, c, v, w), (run, row) in budget.items():
-            wall = (run / "wall_s.txt").read_text().strip() if (run / "wall_s.txt").exists() else ""
+            wall = wall_of(run)
             frames = ("binding: colours + the instruction's colours" if "binding" in v else "roles") \
                 if c == "privileged" else frames_label(v)
             steps = json.loads((run / "summary.json").read_text())["steps"]
-            lines.append(f"| {m} | {c} | {frames} | {steps} | {w} | " + " | ".join(pct(row["tasks"][t]) for t in TASKS) + " | "
+            weights = w.replace("/g", ", guidance ")
+            lines.append(f"| {m} | {c} | {frames} | {steps} | {weights} | " + " | ".join(pct(row["tasks"][t]) for t in TASKS) + " | "
                          + " | ".join(pct(row["categories"][x]) for x in CATEGORIES) + f" | {pct(row['overall'])} | "
                          f"{train_loss(run):.4f} | {wall} |")
         for m in MODELS:
@@ -774,29 +802,35 @@ def report(out: Path, args, seeds: list[int]) -> str:
                          + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} |")
         lines.append("")
     lines += which_table(out, args)
-    ceil = [(name, json.loads(res.read_text())["settings"][0]) for name, variant in
+    ceil = [(name, variant, json.loads(res.read_text())["settings"][0]) for name, variant in
             (("roles (section 8's reference)", "base"), ("colours + the instruction's colours (binding)", "binding"),
              ("binding, keyframe-weighted loss", "binding_keyframe"),
              ("binding, 2 self-attention layers over the condition", "binding_fuse2"),
-             ("binding, 100 demos per task", "binding_demos100"))
-            if (res := out / "eval" / run_dir(out, "dust", "privileged", 0, variant).name / "results.json").exists()]
+             ("binding, 100 demos per task", "binding_demos100"),
+             ("binding, 2 self-attention layers, 100 demos per task", "binding_fuse2_demos100"),
+             ("binding_fuse2, instruction dropout 0.15", "binding_fuse2_cfg"),
+             *((f"binding_fuse2, instruction dropout 0.15, guidance {w:g}", f"binding_fuse2_cfg/g{w:g}")
+               for w in GUIDANCE))
+            if (res := out / "eval" / run_dir(out, "dust", "privileged", 0, variant.split("/")[0]).name
+                / variant.partition("/")[2] / "results.json").exists()]
     if len(ceil) > 1:
-        lines += ["## 10. The binding ceiling (privileged `dust`, seed 0, the same demos and steps)", "",
+        lines += ["## 10. The binding ceiling (privileged `dust`, seed 0, the same steps)", "",
                   "Exact object positions either way. `roles`: each token says which object the instruction names "
                   "(target, goal, other). `binding`: each token has the object's colour instead, and one more token "
                   "the instruction's named colours (`dustbench privileged --binding`), so the head must learn which "
                   "object a colour word picks out, as a vision policy must, with nothing left to perceive.", "",
-                  "| scene tokens | " + " | ".join(TASKS) + " | " + " | ".join(CATEGORIES) + " | overall |",
-                  "|---|" + "---|" * (len(TASKS) + len(CATEGORIES) + 1)]
-        for name, row in ceil:
+                  "| scene tokens | " + " | ".join(TASKS) + " | " + " | ".join(CATEGORIES) + " | overall | train wall (s) |",
+                  "|---|" + "---|" * (len(TASKS) + len(CATEGORIES) + 2)]
+        for name, variant, row in ceil:
             lines.append(f"| {name} | " + " | ".join(pct(row["tasks"][t]) for t in TASKS) + " | "
-                         + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} |")
+                         + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} | "
+                         f"{'' if '/' in variant else wall_of(run_dir(out, 'dust', 'privileged', 0, variant))} |")
         lines.append("")
-    notes = REPO / "bench" / "diagnosis_notes.md"
+    notes = BENCH / "diagnosis_notes.md"
     if notes.exists():
         lines += [notes.read_text().rstrip(), ""]
     text = "\n".join(lines)
-    (REPO / "bench" / "DIAGNOSIS.md").write_text(text)
+    (BENCH / "DIAGNOSIS.md").write_text(text)
     return text
 
 
@@ -891,8 +925,17 @@ def main() -> int:
     p.add_argument("--conditions", default="privileged,vision", help="stage `budget`: which conditions, in order")
     p.add_argument("--budget-variants", default="budget", help=f"stage `budget`: which recipes ({', '.join(BUDGET_VARIANTS)}; "
                    "all but `budget` on the vision condition only)")
+    p.add_argument("--binding-variants", default=",".join(BINDING_VARIANTS),
+                   help="stage `binding`: which variants, in order (default: all)")
     p.add_argument("--report-only", action="store_true")
+    p.add_argument("--report-to", type=Path, default=REPO,
+                   help="the checkout whose bench/diagnosis/ and bench/DIAGNOSIS.md receive the results (default: "
+                        "this script's). Run from a copy of the code, name the working checkout here, or what the "
+                        "copy kept is lost with it")
     args = p.parse_args()
+    global BENCH, KEPT, EARLIER
+    BENCH = args.report_to.resolve() / "bench"
+    KEPT, EARLIER = BENCH / "diagnosis", BENCH / "diagnosis_earlier.md"
     seeds = list(range(args.seeds))
     if not args.report_only:
         d = data(args.out)
@@ -938,16 +981,24 @@ def main() -> int:
                         for weights in ("ema", "raw"):
                             closed_loop(args.out, run, args.episodes, weights=weights)
                             report(args.out, args, seeds)
+                        for w in GUIDANCE if VARIANTS[variant][1].get("instruction_dropout") else ():
+                            closed_loop(args.out, run, args.episodes, weights="ema", guidance=w)
+                            report(args.out, args, seeds)
         if "precision" in stages:   # how precisely must perception place the objects?
             run = train(args.out, d, "dust", "privileged", 0, args.steps)
             closed_loop(args.out, run, args.episodes)
             precision(args.out, d, run, args.episodes)
             report(args.out, args, seeds)
         if "binding" in stages:   # the binding ceiling: privileged positions, the named object to find by colour
-            for variant in BINDING_VARIANTS:
+            for variant in args.binding_variants.split(","):
+                if variant not in BINDING_VARIANTS:
+                    raise SystemExit(f"unknown binding variant {variant!r} ({', '.join(BINDING_VARIANTS)})")
                 run = train(args.out, d, "dust", "privileged", 0, args.steps, variant)
                 closed_loop(args.out, run, args.episodes)
                 report(args.out, args, seeds)
+                for w in GUIDANCE if VARIANTS[variant][1].get("instruction_dropout") else ():
+                    closed_loop(args.out, run, args.episodes, guidance=w)
+                    report(args.out, args, seeds)
         if "which" in stages:   # eval only: which object the gripper goes to (the named one, another, none)
             for run in which_runs(args.out, args.budget_variants.split(",")):
                 for steps in (0, HANDOVER) if "-vision-" in run.name else (0,):

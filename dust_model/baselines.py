@@ -69,12 +69,12 @@ class GrootDiT(nn.Module):
         return self.enc.with_aux(l_a + self.cfg.lambda_align * l_align, {"action": l_a.detach(), "align": l_align.detach()})
 
     def sample(self, batch: dict, steps: int = 4, q: int = 1, mode: str = "joint",
-               generator: torch.Generator | None = None) -> dict:
+               generator: torch.Generator | None = None, guidance: float = 1.0) -> dict:
         self.enc.check(batch["embodiment"])
         if q != 1 or mode not in ("joint", "zero_vision"):
             raise ValueError(f"{'flare' if self.align else 'groot_dit'} samples actions only: q = 1 and no "
                              f"{mode} mode")
-        return sampling.actions_only(self, batch, steps, generator)
+        return sampling.actions_only(self, batch, steps, generator, guidance)
 
 
 class DiTDecoupled(nn.Module):
@@ -104,6 +104,6 @@ class DiTDecoupled(nn.Module):
         return self.enc.with_aux(*flow.dual_loss(self, batch, False, self.cfg.lambda_wm, self.cfg.beta_s, generator))
 
     def sample(self, batch: dict, steps: int = 4, q: int = 1, mode: str = "joint",
-               generator: torch.Generator | None = None) -> dict:
+               generator: torch.Generator | None = None, guidance: float = 1.0) -> dict:
         self.enc.check(batch["embodiment"])
-        return sampling.dual(self, batch, steps, q, mode, generator)
+        return sampling.dual(self, batch, steps, q, mode, generator, guidance)

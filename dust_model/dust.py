@@ -52,8 +52,8 @@ class DUST(nn.Module):
                                                  generator))
 
     def sample(self, batch: dict, steps: int = 4, q: int = 1, mode: str = "joint",
-               generator: torch.Generator | None = None) -> dict:
+               generator: torch.Generator | None = None, guidance: float = 1.0) -> dict:
         self.enc.check(batch["embodiment"])
         if self.joint_tau and q != 1:
             raise ValueError("mmdit_joint shares one tau between the modalities: sample it with q = 1")
-        return sampling.dual(self, batch, steps, q, mode, generator)
+        return sampling.dual(self, batch, steps, q, mode, generator, guidance)

@@ -10,6 +10,11 @@ Euler; raising N_A with q = 1 is the synchronous scaling of the appendix. Modes:
   inverse      a given clean future (batch["future"]) held at tau_o = 1; actions denoised
   forward      a given clean action chunk (batch["action"]) held at tau_A = 1; the future predicted
 `actions_only` is plain Euler on actions for the DiT baselines.
+
+`guidance` w != 1 (either sampler) is classifier-free guidance on the instruction (Ho & Salimans 2022):
+every velocity is v_free + w (v_cond - v_free), where v_free is the same model with the instruction's
+condition tokens (batch["cond_text"], bool [B, N_c]) masked out, as `instruction_dropout` trained it to
+act; w > 1 pushes the sample toward what the instruction changes. Two evaluations per step (nfe counts both).
 """
 from __future__ import annotations
 
@@ -32,8 +37,35 @@ def _noise(batch: dict, shape: tuple, generator) -> torch.Tensor:
     return torch.randn((b, *shape), generator=generator, device=dev)
 
 
+class Guided:
+    """A model whose velocity is classifier-free guided on the instruction: v_free + w (v_cond - v_free)."""
+
+    def __init__(self, model, weight: float, batch: dict):
+        if "cond_text" not in batch:
+            raise ValueError("guidance needs batch['cond_text'], the condition tokens of the instruction")
+        self.model, self.weight, self.cfg = model, float(weight), model.cfg
+        mask, text = batch["cond_mask"], batch["cond_text"]
+        free = mask & ~text
+        # a row that would be left without any condition token keeps its own (no guidance there)
+        self.free_mask = torch.where(free.any(1, keepdim=True), free, mask)
+
+    def velocity(self, batch: dict, *args):
+        cond = self.model.velocity(batch, *args)
+        free = self.model.velocity({**batch, "cond_mask": self.free_mask}, *args)
+        return tuple(c if c is None else u + self.weight * (c - u) for c, u in zip(cond, free))
+
+
+def _guided(model, batch: dict, guidance: float):
+    """(the model to sample, evaluations per step)."""
+    if guidance == 1:
+        return model, 1
+    return Guided(model, guidance, batch), 2
+
+
 @torch.no_grad()
-def dual(model, batch: dict, steps: int = 4, q: int = 1, mode: str = "joint", generator=None) -> dict:
+def dual(model, batch: dict, steps: int = 4, q: int = 1, mode: str = "joint", generator=None,
+         guidance: float = 1.0) -> dict:
+    model, per = _guided(model, batch, guidance)
     cfg = model.cfg
     if mode not in MODES:
         raise ValueError(f"unknown sampling mode {mode!r}; choose from {', '.join(MODES)}")
@@ -46,13 +78,13 @@ def dual(model, batch: dict, steps: int = 4, q: int = 1, mode: str = "joint", ge
         tau_o = _full(batch, 1.0 if mode == "inverse" else 0.0)
         for i in range(steps):
             v_a, _ = model.velocity(batch, a, _full(batch, i / steps), o, tau_o)
-            a, nfe, updates = a + v_a / steps, nfe + 1, updates + 1
+            a, nfe, updates = a + v_a / steps, nfe + per, updates + 1
         return {"action": a, "future": o, "nfe": nfe, "action_updates": updates}
     level = 0   # the actions' current level, in units of 1/N_A
     for j in range(n_o):
         tau_a = _full(batch, 1.0 if mode == "forward" else level / steps)
         v_a, v_o = model.velocity(batch, a, tau_a, o, _full(batch, j / n_o))
-        nfe += 1
+        nfe += per
         o = o + v_o / n_o
         if mode == "joint" and j % q == 0:
             a, level, updates = a + v_a / steps, level + 1, updates + 1
@@ -60,12 +92,13 @@ def dual(model, batch: dict, steps: int = 4, q: int = 1, mode: str = "joint", ge
 
 
 @torch.no_grad()
-def actions_only(model, batch: dict, steps: int = 4, generator=None) -> dict:
+def actions_only(model, batch: dict, steps: int = 4, generator=None, guidance: float = 1.0) -> dict:
     if steps < 1:
         raise ValueError(f"steps (N_A) must be >= 1, got {steps}")
+    model, per = _guided(model, batch, guidance)
     cfg = model.cfg
     a = _noise(batch, (cfg.chunk, cfg.action_dim), generator)
     for i in range(steps):
         v_a, _ = model.velocity(batch, a, _full(batch, i / steps))
         a = a + v_a / steps
-    return {"action": a, "future": None, "nfe": steps, "action_updates": steps}
+    return {"action": a, "future": None, "nfe": steps * per, "action_updates": steps}

@@ -16,7 +16,8 @@ inference (frames embedded live, or read from `.emb.npy`) both call `build_condi
 
 A `scene` layout (tokens, dim) replaces all of it: the condition is a per-sample
 `{key}.privileged.npy` of ground-truth scene tokens (DustBench's object poses and roles,
-dustdata/sim/dustbench/privileged.py), its last channel 1 on real tokens: no frames, no text.
+dustdata/sim/dustbench/privileged.py), its last channel 1 on real tokens: no frames, no text (or, with the
+binding tokens, the instruction's named colours as one token whose `instruction` feature is 1).
 
 A `pixels` layout (size, keypoints) keeps the instruction's tokens and the per-source channels but
 gives each camera `keypoints` rows whose content the model writes: a keypoint encoder trained with the
@@ -144,6 +145,19 @@ def frame_pixels(frames: np.ndarray, size: int) -> np.ndarray:
     out = np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in flat]) if len(flat) else \
         np.zeros((0, size, size, 3), np.uint8)
     return out.reshape(*frames.shape[:-3], size, size, 3)
+
+
+def instruction_channel(layout: ConditionLayout, scene_features=None) -> int | None:
+    """The channel of Phi_t that is 1 on the instruction's tokens, or None where the condition has no tokens of its
+    own for the instruction: frames + text (the text source's one-hot, the last channel), a scene whose features
+    name an `instruction` token (DustBench's binding tokens), not a VLM's fused sequence nor role-labelled scene
+    tokens. What instruction dropout masks in training and classifier-free guidance masks in sampling."""
+    if layout.vlm is not None:
+        return None
+    if layout.scene is not None:
+        features = list(scene_features or [])
+        return features.index("instruction") if "instruction" in features else None
+    return layout.dim - 1
 
 
 def scene_condition(tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -59,6 +59,9 @@ class TrainConfig:
     cond_film: bool = False                        # FiLM every frame token of the condition by the instruction
     keyframe_weight: float = 0.0                   # weight the action loss by what the state leaves unexplained,
                                                    # to this power (pipelines/keyframes.py; 0: uniform)
+    instruction_dropout: float = 0.0               # drop the instruction's tokens from this fraction of samples,
+                                                   # so the policy also learns without it: what classifier-free
+                                                   # guidance (`dustdata eval --guidance W`) needs
     vlm: str = ""                                  # vlm_live: the frozen VLM's local folder (vlm:DIR or DIR)
     vlm_layer: int = 0                             # vlm_live: its LLM layer (1..N, negative from the end; 0: N // 2)
     trust_remote_code: bool = False                # vlm_live: run the VLM folder's own model code
@@ -94,6 +97,8 @@ class TrainConfig:
                   (0 <= self.warmup < 1, f"warmup is a fraction of the steps in [0, 1), got {self.warmup}"),
                   (self.action_frame in ("absolute", "relative"),
                    f"action_frame must be 'absolute' or 'relative', got {self.action_frame!r}"),
+                  (0 <= self.instruction_dropout < 1,
+                   f"instruction_dropout is a fraction of the samples in [0, 1), got {self.instruction_dropout}"),
                   (self.frames in ("frozen", "learned"), f"frames must be 'frozen' or 'learned', got {self.frames!r}"),
                   (self.frame_size >= 16 and self.frame_size % 4 == 0 and self.keypoints >= 1 and self.frame_shift >= 0,
                    "frame_size must be a multiple of 4 and >= 16, keypoints >= 1, frame_shift >= 0")]

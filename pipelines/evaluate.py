@@ -20,6 +20,9 @@ larger M trusts the newest plan more); the policy then re-plans every step unles
 With noise = "episode" every act call of an episode starts its denoising from the same noise (the policy is
 re-seeded with the episode's seed before each call) instead of fresh noise per call: where the policy is unsure
 between modes (which button), consecutive plans then tend to pick the same one instead of switching.
+With guidance W != 1 every act call samples with classifier-free guidance on the instruction (a run trained
+with `instruction_dropout`; dust_model/sampling.py): the velocity is v_free + W (v_cond - v_free), so W > 1
+exaggerates what the instruction changes, e.g. which of two drawers the arm sets off toward.
 """
 from __future__ import annotations
 
@@ -175,10 +178,10 @@ class Rollouts:
     """One process's policy (loaded once) and environments (one per task, re-seeded per episode)."""
 
     def __init__(self, policy, embodiment: str, image_size: int, n_a: int, exec_horizon: int,
-                 ensemble: float | None = None, noise: str = "fresh"):
+                 ensemble: float | None = None, noise: str = "fresh", guidance: float = 1.0):
         self.policy = policy
         self.embodiment, self.image_size, self.n_a, self.h = embodiment, image_size, n_a, exec_horizon
-        self.ensemble, self.noise = ensemble, noise
+        self.ensemble, self.noise, self.guidance = ensemble, noise, guidance
         self.envs = {}
 
     def env(self, task: str):
@@ -204,6 +207,8 @@ class Rollouts:
 
             shape = getattr(getattr(self.policy, "layout", None), "scene", None)   # which scene tokens it was trained on
             extra["scene"] = observe(env, binding=shape == (BINDING_TOKENS, BINDING_DIM))[0]
+        if self.guidance != 1:
+            extra["guidance"] = self.guidance
         return np.asarray(self.policy.act(images, obs["state"], obs["instruction"], embodiment=self.embodiment,
                                           steps=self.n_a, q=setting.q, mode=setting.mode, **extra))
 
@@ -364,10 +369,11 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
              qs=(1,), zero_vision: bool = False, exec_horizon: int | None = None, workers: int = 1, out=None,
              video: int = 0, image_size: int = 96, expert_noise: float = DEFAULT_EXPERT_NOISE,
              weights: str = "auto", server: str | None = None, rerun=None, rerun_episodes: int = 4,
-             ensemble: float | None = None, noise: str = "fresh") -> dict:
+             ensemble: float | None = None, noise: str = "fresh", guidance: float = 1.0) -> dict:
     """Evaluate a policy (see resolve) on DustBench; write results.json/.md/.png (and videos) to `out`, and
     with `rerun` (a .rrd path) a rerun recording of the first `rerun_episodes` rollouts; `ensemble` M: ACT's
-    temporal ensembling of overlapping chunks, `noise` "fresh" or "episode" (see the module's docstring)."""
+    temporal ensembling of overlapping chunks, `noise` "fresh" or "episode", `guidance` W: classifier-free
+    guidance on the instruction (see the module's docstring)."""
     from dustdata.progress import progress
     from dustdata.sim.dustbench import TASKS
 
@@ -392,6 +398,13 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
         ident["weights"] = "ema" if getattr(policy, "ema", False) else "raw"
     if noise not in NOISE:
         raise EvalError(f"noise must be one of {', '.join(NOISE)}, got {noise!r}")
+    if guidance != 1:
+        if not (math.isfinite(guidance) and guidance >= 0):
+            raise EvalError(f"guidance W must be a finite number >= 0, got {guidance}")
+        if server is not None or not getattr(policy, "guidable", False):
+            raise EvalError(f"guidance {guidance:g}: " + ("not through --server" if server is not None else
+                            "the policy has no instruction tokens of its own to mask (the expert, a VLM condition "
+                            "or role-labelled scene tokens) or was trained with instruction_dropout = 0"))
     if ensemble is not None:
         if not (math.isfinite(ensemble) and ensemble >= 0):
             raise EvalError(f"ensemble weight M must be a finite number >= 0, got {ensemble}")
@@ -410,7 +423,7 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
         except RecordingError as exc:
             raise EvalError(str(exc)) from None
 
-    main = Rollouts(policy, embodiment, image_size, n_a, h, ensemble, noise)
+    main = Rollouts(policy, embodiment, image_size, n_a, h, ensemble, noise, guidance)
     settings = [Setting("joint", q) for q in qs] + ([Setting("zero_vision", 1)] if zero_vision else [])
     first_seed = episode_seed(seeds[0], tasks[0], 0)
     skipped = {s: why for s in settings if (why := main.refusal(s, tasks[0], first_seed)) is not None}
@@ -434,7 +447,7 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
             import multiprocessing
 
             threads = max(1, (os.cpu_count() or 1) // workers)
-            initargs = (spec, expert_noise, weights, threads, (embodiment, image_size, n_a, h, ensemble, noise))
+            initargs = (spec, expert_noise, weights, threads, (embodiment, image_size, n_a, h, ensemble, noise, guidance))
             # spawned, not forked: each worker makes its own GL context and loads the policy once
             with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                      initializer=_init_worker, initargs=initargs) as pool:
@@ -456,7 +469,8 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
         rows.append(summarize(s, records, latencies, tasks))
     report = {"config": {"bench": "dustbench", "embodiment": embodiment, "tasks": tasks, "episodes": episodes,
                          "seeds": seeds, "n_a": n_a, "qs": qs, "zero_vision": zero_vision, "chunk": policy.chunk,
-                         "exec_horizon": h, "ensemble": ensemble, "noise": noise, "image_size": image_size,
+                         "exec_horizon": h, "ensemble": ensemble, "noise": noise, "guidance": guidance,
+                         "image_size": image_size,
                          "workers": workers, "video": video},
               "policy": ident, "settings": rows}
     if rerun is not None:
@@ -488,7 +502,8 @@ def markdown(report: dict) -> str:
              f"interval], {per_task} episodes per task; N_A={c['n_a']}, chunk {c['chunk']}, "
              f"exec horizon {c['exec_horizon']}"
              + (f", chunks ensembled (M = {c['ensemble']:g})" if c.get("ensemble") is not None else "")
-             + (", one noise per episode" if c.get("noise") == "episode" else "") + ".", "",
+             + (", one noise per episode" if c.get("noise") == "episode" else "")
+             + (f", guidance W = {c['guidance']:g}" if c.get("guidance", 1) != 1 else "") + ".", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in report["settings"]:
         if row["skipped"] is not None:
@@ -579,6 +594,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", choices=list(NOISE), default="fresh",
                    help="each act call's initial denoising noise: fresh (default) or the same for every call of "
                         "an episode (consecutive plans then tend to commit to the same mode)")
+    p.add_argument("--guidance", type=float, default=1.0, metavar="W",
+                   help="classifier-free guidance on the instruction: each velocity v_free + W (v_cond - v_free), "
+                        "v_free with the instruction's tokens masked (a run trained with instruction_dropout > 0; "
+                        "two model evaluations per step). 1: off (default)")
     p.add_argument("--workers", type=int, default=1, help="processes, each loading the policy once (default 1); "
                    "results do not depend on it")
     p.add_argument("--out", default=None, help="default: RUN_DIR/eval (for a checkpoint folder: its run's "
@@ -611,7 +630,7 @@ def main(argv: list[str]) -> int:
                           exec_horizon=args.exec_horizon, workers=args.workers, out=args.out, video=args.video,
                           image_size=args.image_size, expert_noise=args.expert_noise, weights=args.weights,
                           server=args.server, rerun=args.rerun, rerun_episodes=args.rerun_episodes,
-                          ensemble=args.ensemble, noise=args.noise)
+                          ensemble=args.ensemble, noise=args.noise, guidance=args.guidance)
     except EvalError as exc:
         print(f"dustdata eval: error: {exc}", file=sys.stderr)
         return 2

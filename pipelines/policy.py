@@ -29,7 +29,8 @@ import torch
 
 from dust_model import DustConfig, build
 from pipelines import checkpoint
-from pipelines.condition import ConditionLayout, build_condition, frame_pixels, scene_condition, vlm_condition
+from pipelines.condition import (ConditionLayout, build_condition, frame_pixels, instruction_channel, scene_condition,
+                                 vlm_condition)
 from pipelines.normalize import Normalizer
 
 
@@ -49,6 +50,10 @@ class Policy:
         self.normalizer = Normalizer.from_dict(meta["normalizer"])
         self.info = {n: e for n, e in meta["embodiments"].items() if e["action_dim"] > 0}
         self.generator = torch.Generator(self.device).manual_seed(0)
+        # the condition channel marking the instruction's tokens (what guidance masks); runs from before it was
+        # recorded: the frames + text layout's text source, and none for a scene
+        self.instruction_channel = meta["instruction_channel"] if "instruction_channel" in meta else \
+            instruction_channel(self.layout)
         self.last_nfe = 0
         self.ema = False   # whether the weights are the run's EMA (set by load)
         self._cut_warned = False
@@ -205,11 +210,19 @@ class Policy:
                 rows[-1]["pixels"] = self.pixels(o.get("images") or {})
         return rows
 
+    @property
+    def guidable(self) -> bool:
+        """Whether `guidance` applies: the condition has the instruction's own tokens to mask, and the run was trained
+        with `instruction_dropout`, so its velocity without them means something."""
+        return self.instruction_channel is not None and self.meta.get("config", {}).get("instruction_dropout", 0) > 0
+
     @torch.no_grad()
     def act_batch(self, rows: list[dict], generators: list[torch.Generator] | None = None, *, steps: int = 4,
-                  q: int = 1, mode: str = "joint") -> list[np.ndarray]:
+                  q: int = 1, mode: str = "joint", guidance: float = 1.0) -> list[np.ndarray]:
         """Prepared observations (see prepare) in one forward pass; each row's noise from its own generator
-        (default: the policy's), so a row's actions do not depend on what it is batched with."""
+        (default: the policy's), so a row's actions do not depend on what it is batched with. `guidance` w != 1:
+        classifier-free guidance on the instruction (dust_model/sampling.py), for a run trained with
+        `instruction_dropout` (without it the unconditional velocity was never trained)."""
         cfg, dev, b = self.cfg, self.device, len(rows)
         stack = {key: torch.from_numpy(np.stack([r[key] for r in rows])).to(dev)
                  for key in ("cond", "cond_mask", "state", "state_mask", "pixels") if key in rows[0]}
@@ -219,16 +232,26 @@ class Policy:
                  "future": torch.zeros(b, cfg.vision_tokens, cfg.vision_dim, device=dev),
                  "future_mask": torch.zeros(b, dtype=torch.bool, device=dev),
                  "embodiment": torch.tensor([self.info[r["embodiment"]]["id"] for r in rows], device=dev)}
-        out = self.model.sample(batch, steps=steps, q=q, mode=mode, generator=generators or [self.generator] * b)
+        if guidance != 1:
+            if not self.guidable:
+                raise PolicyError(f"guidance {guidance:g}: " + (
+                    "this run's condition has no tokens of the instruction's own to mask (a VLM's fused sequence, "
+                    "or role-labelled scene tokens)" if self.instruction_channel is None else
+                    "this run was trained with instruction_dropout = 0, so it never learned to act without the "
+                    "instruction; train with instruction_dropout > 0 (e.g. 0.1)"))
+            batch["cond_text"] = batch["cond"][..., self.instruction_channel] > 0.5
+        out = self.model.sample(batch, steps=steps, q=q, mode=mode, generator=generators or [self.generator] * b,
+                                guidance=guidance)
         self.last_nfe = out["nfe"]
         actions = out["action"].float().cpu().numpy()
         # a relative-frame run's chunk is relative to the state it was planned from
         return [self.normalizer.denormalize_action(r["embodiment"], a, r["raw_state"]) for r, a in zip(rows, actions)]
 
     def act(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, *, embodiment: str | None = None,
-            steps: int = 4, q: int = 1, mode: str = "joint", scene: np.ndarray | None = None) -> np.ndarray:
+            steps: int = 4, q: int = 1, mode: str = "joint", scene: np.ndarray | None = None,
+            guidance: float = 1.0) -> np.ndarray:
         row = self.prepare(images, state, instruction, embodiment=embodiment, scene=scene)
-        return self.act_batch([row], steps=steps, q=q, mode=mode)[0]
+        return self.act_batch([row], steps=steps, q=q, mode=mode, guidance=guidance)[0]
 
 
 def _load_vlm(ckpt: Path, want: dict, spec: str | None, device: str):

@@ -31,6 +31,7 @@ import torch.distributed as dist
 
 from dust_model import DustConfig, build, parameter_count
 from pipelines import checkpoint
+from pipelines.condition import instruction_channel
 from pipelines.config import ConfigError, TrainConfig, load
 from pipelines.data import LoaderError, MixtureSpec, loader_state, make_loader
 
@@ -130,6 +131,12 @@ class Trainer:
                 raise ConfigError(f"cond_film FiLMs frame tokens by the instruction: the {cfg.condition!r} condition "
                                   f"has no frame and text tokens")
             frames["cond_film_sources"] = len(info["cameras"]) + 1
+        features = {tuple((d.privileged or {}).get("features", ())) for src in self.spec.sources for d in src.datasets}
+        self.instruction_channel = instruction_channel(info["layout"], features.pop() if len(features) == 1 else None)
+        if cfg.instruction_dropout > 0 and self.instruction_channel is None:
+            raise ConfigError(f"instruction_dropout masks the instruction's own tokens: the {cfg.condition!r} condition "
+                              f"has none (a VLM fuses it with the frames; role-labelled scene tokens carry it in every "
+                              f"object's role)")
         self.model_cfg = cfg.model_config(state_dim=d_s, action_dim=d_a, chunk=info["k"], vision_tokens=info["N_v"],
                                           vision_dim=info["D_v"], cond_dim=info["D_c"], **frames)
         torch.manual_seed(cfg.seed)
@@ -177,7 +184,8 @@ class Trainer:
                 "config": self.cfg.to_dict(), "normalizer": self.spec.normalizer.to_dict(),
                 "layout": self.spec.layout.to_dict(), "embedder": self.spec.embedder,
                 "embodiments": self.spec.info()["embodiments"], "trained_embodiment_ids": self.trained_ids,
-                "world_size": self.world, **({"vlm": self.spec.vlm} if self.spec.vlm is not None else {})}
+                "world_size": self.world, "instruction_channel": self.instruction_channel,
+                **({"vlm": self.spec.vlm} if self.spec.vlm is not None else {})}
 
     def _resume(self, ckpt: Path) -> dict:
         meta = checkpoint.load_meta(ckpt)
@@ -238,6 +246,10 @@ class Trainer:
         batch = {k: (v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in raw.items()}
         if self.keyframes is not None:   # each sample's action-loss weight (pipelines/keyframes.py)
             batch["weight"] = torch.tensor([self.keyframes.get(k, 1.0) for k in batch["keys"]], device=self.device)
+        if self.cfg.instruction_dropout > 0:   # these samples train the unconditional policy guidance contrasts with
+            drop = torch.rand(batch["cond_mask"].shape[0], generator=self.generator, device=self.device)
+            text = batch["cond"][..., self.instruction_channel] > 0.5
+            batch["cond_mask"] = batch["cond_mask"] & ~(text & (drop < self.cfg.instruction_dropout)[:, None])
         if self.cfg.stage == "pretrain":
             batch["action_mask"] = torch.zeros_like(batch["action_mask"])
         return batch, wait

@@ -99,12 +99,18 @@ def test_the_binding_tokens_carry_colours_and_the_instructions_colours_not_roles
     assert (m["tokens"], m["dim"], m["binding"]) == (BINDING_TOKENS, BINDING_DIM, True)
     assert all(decode_npy(mm["privileged.npy"]).shape == (BINDING_TOKENS, BINDING_DIM)
                for _, mm in samples(tmp_path / "bind"))
-    # a policy trained on them is fed the same layout by the evaluator
+    # a policy trained on them is fed the same layout by the evaluator; the instruction's token is what instruction
+    # dropout and guidance mask
     Trainer(load(base={"out": str(tmp_path / "run"), "preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0,
-                       "condition": "privileged", "data": [{"path": str(tmp_path / "bind")}]})).fit()
-    assert Policy.load(tmp_path / "run").layout.scene == (BINDING_TOKENS, BINDING_DIM)
-    report = evaluate(tmp_path / "run", tasks=["press_button"], embodiment=CART, episodes=1, out=tmp_path / "eval")
-    assert report["settings"][0]["overall"]["episodes"] == 1
+                       "condition": "privileged", "data": [{"path": str(tmp_path / "bind")}],
+                       "instruction_dropout": 0.5})).fit()
+    policy = Policy.load(tmp_path / "run")
+    assert policy.layout.scene == (BINDING_TOKENS, BINDING_DIM) and policy.guidable
+    assert policy.instruction_channel == bcol["instruction"]
+    report = evaluate(tmp_path / "run", tasks=["press_button"], embodiment=CART, episodes=1, out=tmp_path / "eval",
+                      guidance=2.0)
+    assert report["settings"][0]["overall"]["episodes"] == 1 and report["config"]["guidance"] == 2.0
+    assert report["settings"][0]["mean_nfe"] == 8   # N_A = 4 steps, two evaluations each
 
 
 def test_the_opened_drawer_shows_in_its_joint_over_the_episode(datasets):
@@ -166,6 +172,8 @@ def test_a_privileged_policy_trains_acts_on_the_scene_and_evaluates(datasets, tm
     Trainer(cfg).fit()
     with pytest.raises(ConfigError, match="cond_film FiLMs frame tokens by the instruction"):   # no frames, no text
         Trainer(load(base={**cfg.to_dict(), "out": str(tmp_path / "film"), "cond_film": True}))
+    with pytest.raises(ConfigError, match="instruction_dropout masks the instruction's own tokens"):   # roles
+        Trainer(load(base={**cfg.to_dict(), "out": str(tmp_path / "drop"), "instruction_dropout": 0.1}))
     policy = Policy.load(tmp_path / "run")
     assert policy.privileged and policy.cameras == []
     env = make_env("press_button", CART, 4)

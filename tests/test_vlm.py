@@ -22,6 +22,11 @@ from test_pipeline_data import build, members
 from vlm_models import ARCHITECTURES, save_tiny_vlm
 
 
+def close(a: np.ndarray, b: np.ndarray) -> None:
+    """Equal to a float16 step or two of the tokens' scale."""
+    np.testing.assert_allclose(a.astype(np.float32), b.astype(np.float32), rtol=2e-3, atol=2e-4)
+
+
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     root = tmp_path_factory.mktemp("vlms")
@@ -65,12 +70,14 @@ def test_the_middle_layer_of_each_architecture_offline_and_batch_independent(mod
     assert n[0] == vlm.count_tokens([(48, 64), (48, 64)], "pick up the cube")   # the processor alone counts it
     assert not out["tokens"][1, n[1]:].any()                                     # zero past the prompt
     alone = vlm.embed(obs[1:])                                                   # a sample's tokens are its own
-    assert np.array_equal(alone["tokens"][0, :n[1]], out["tokens"][1, :n[1]])
+    # to float16 rounding: BLAS may sum a batch of 2 in another order than a batch of 1 (it does on the AMD EPYC
+    # kind), while padding leaking into a sample would move its tokens by far more
+    close(alone["tokens"][0, :n[1]], out["tokens"][1, :n[1]])
     # the hook reads what transformers itself returns as hidden_states[layer], and stops the pass there
     enc = vlm._inputs(obs[:1])
     with torch.no_grad():
         ref = vlm.model(**enc, output_hidden_states=True).hidden_states[2][0].numpy().astype(np.float16)
-    assert np.array_equal(ref, out["tokens"][0, :n[0]])
+    close(ref, out["tokens"][0, :n[0]])
     assert load_vlm(f"vlm:{models[arch]}", layer=-1).layer == 4
     with pytest.raises(EmbedError, match="layer 0 is outside"):
         load_vlm(f"vlm:{models[arch]}", layer=0)
