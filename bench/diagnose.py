@@ -77,6 +77,8 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "fuse2": ("tiny", {"arch": {"cond_layers": 2, "cond_width": 128}}),
             # 100 demos per task instead of 25 (seeds 25..99 added): 4x the layouts to learn where the named object is
             "demos100": ("tiny", {"demos": 100}),
+            # both: on the binding ceiling, fusion with 4x the demos lifts 22% (fuse2) to ~48% (note 31)
+            "fuse2_demos100": ("tiny", {"demos": 100, "arch": {"cond_layers": 2, "cond_width": 128}}),
             # stage `budget`: the issue's 30 minutes of 2 cores (~3500 steps on this machine, set by --budget-steps),
             # with an EMA of the weights so the same run is evaluated with its raw and its EMA weights
             "budget": ("tiny", {"ema": 0.999}),
@@ -703,11 +705,13 @@ def report(out: Path, args, seeds: list[int]) -> str:
         lines.append("")
     changes = {v: json.loads(res.read_text())["settings"][0] for v in VARIANTS
                if (res := out / "eval" / run_dir(out, "dust", "vision", 0, v).name / "results.json").exists()}
-    if len(changes) > 1 and "base" in changes:
-        base = changes["base"]["overall"]["rate"]
+    if changes:
+        base = changes["base"]["overall"]["rate"] if "base" in changes else None
         lines += ["## 4. Changes, each alone (`dust`, vision condition, seed 0)", "",
                   "Held-out action MSE beside the same with each sample's frames taken from another sample "
-                  "(`rolled`): equal MSEs mean the policy does not read its frames.", "",
+                  "(`rolled`): equal MSEs mean the policy does not read its frames."
+                  + ("" if base is not None else " The base's run is the earlier tables' (its folder was lost), so "
+                     "`vs base` is left blank here."), "",
                   "| change | tower | config | " + " | ".join(CATEGORIES) + " | overall | vs base (points) | "
                   "held-out action MSE | rolled | train wall (s) |", "|---|---|---|" + "---|" * (len(CATEGORIES) + 5)]
         for v, row in changes.items():
@@ -717,10 +721,11 @@ def report(out: Path, args, seeds: list[int]) -> str:
             mse = f"{olj['mse']:.4f}" if olj else ""
             rolled = f"{olj['mse_rolled']:.4f}" if "mse_rolled" in olj else ""
             wall = wall_of(run)
+            vs = "" if base is None else f"{100 * (row['overall']['rate'] - base):+.0f}"
             tower, change = VARIANTS[v]
             lines.append(f"| {v} | {tower} | {json.dumps(change) if change else '(reproduction)'} | "
                          + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} | "
-                         f"{100 * (row['overall']['rate'] - base):+.0f} | {mse} | {rolled} | {wall} |")
+                         f"{vs} | {mse} | {rolled} | {wall} |")
         lines.append("")
     hz = {(cond, h): json.loads(res.read_text())["settings"][0] for cond in CONDITIONS for h in HORIZONS
           if (res := out / "eval" / run_dir(out, "dust", cond, 0).name / f"h{h}" / "results.json").exists()}
