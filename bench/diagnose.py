@@ -79,6 +79,9 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "demos100": ("tiny", {"demos": 100}),
             # both: on the binding ceiling, fusion with 4x the demos lifts 22% (fuse2) to ~48% (note 31)
             "fuse2_demos100": ("tiny", {"demos": 100, "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... on grid 8 (12 x 12 pixel patches instead of 24 x 24): fewer objects share a token (note 33)
+            "fuse2_grid8_demos100": ("tiny", {"demos": 100, "vision_grid": 8,
+                                              "arch": {"cond_layers": 2, "cond_width": 128}}),
             # stage `budget`: the 30 minutes of 2 cores (~3500 steps on this machine, set by --budget-steps),
             # with an EMA of the weights so the same run is evaluated with its raw and its EMA weights
             "budget": ("tiny", {"ema": 0.999}),

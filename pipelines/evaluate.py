@@ -398,13 +398,16 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
         ident["weights"] = "ema" if getattr(policy, "ema", False) else "raw"
     if noise not in NOISE:
         raise EvalError(f"noise must be one of {', '.join(NOISE)}, got {noise!r}")
-    if guidance != 1:
-        if not (math.isfinite(guidance) and guidance >= 0):
-            raise EvalError(f"guidance W must be a finite number >= 0, got {guidance}")
-        if server is not None or not getattr(policy, "guidable", False):
-            raise EvalError(f"guidance {guidance:g}: " + ("not through --server" if server is not None else
-                            "the policy has no instruction tokens of its own to mask (the expert, a VLM condition "
-                            "or role-labelled scene tokens) or was trained with instruction_dropout = 0"))
+    if not (math.isfinite(guidance) and guidance >= 0):
+        raise EvalError(f"guidance W must be a finite number >= 0, got {guidance}")
+    if server is not None:   # the server samples with its own --guidance
+        served = policy.metadata.get("guidance", 1.0)
+        if served != guidance:
+            raise EvalError(f"{server} samples with guidance {served:g} (dustdata serve --guidance); pass --guidance "
+                            f"{served:g}")
+    elif guidance != 1 and not getattr(policy, "guidable", False):
+        raise EvalError(f"guidance {guidance:g}: the policy has no instruction tokens of its own to mask (the expert, "
+                        f"a VLM condition or role-labelled scene tokens) or was trained with instruction_dropout = 0")
     if ensemble is not None:
         if not (math.isfinite(ensemble) and ensemble >= 0):
             raise EvalError(f"ensemble weight M must be a finite number >= 0, got {ensemble}")

@@ -128,10 +128,11 @@ class Request:
 class Served:
     """The run's policy, what it expects of an observation, and the batched forward pass."""
 
-    def __init__(self, policy, run: str, n_a: int = 4, q: int = 1, image_sizes: dict | None = None):
+    def __init__(self, policy, run: str, n_a: int = 4, q: int = 1, image_sizes: dict | None = None,
+                 guidance: float = 1.0):
         from dustdata.embodiment import Embodiment
 
-        self.policy, self.run, self.n_a, self.q = policy, run, n_a, q
+        self.policy, self.run, self.n_a, self.q, self.guidance = policy, run, n_a, q, guidance
         self.image_sizes = image_sizes or {}
         self.specs = {}
         for name, info in policy.info.items():
@@ -157,7 +158,7 @@ class Served:
                 "run": self.run, "checkpoint": Path(meta["checkpoint"]).name, "step": meta.get("step"),
                 "model": meta["model"], "weights": "ema" if self.policy.ema else "raw",
                 "embodiments": self.specs, "cameras": list(self.policy.cameras), "chunk": self.policy.chunk,
-                "n_a": self.n_a, "q": self.q, "privileged": self.policy.privileged,
+                "n_a": self.n_a, "q": self.q, "guidance": self.guidance, "privileged": self.policy.privileged,
                 "scene_shape": list(self.policy.layout.scene) if self.policy.privileged else None,
                 "instruction": ("none: the run reads ground-truth scene tokens (obs['scene'])" if self.policy.privileged
                                 else "obs['prompt'], a string, embedded on the server by the run's text model"),
@@ -251,7 +252,8 @@ class Served:
                     results[i] = RequestError(str(exc))
         if rows:
             try:
-                actions = self.policy.act_batch(rows, [requests[i].generator for i in idx], steps=self.n_a, q=self.q)
+                actions = self.policy.act_batch(rows, [requests[i].generator for i in idx], steps=self.n_a, q=self.q,
+                                                guidance=self.guidance)
                 for i, a in zip(idx, actions):
                     results[i] = np.ascontiguousarray(a, dtype=np.float32)
             except Exception as exc:   # a model failure is this batch's, never the server's
@@ -398,12 +400,16 @@ def image_sizes_of(meta: dict) -> dict:
     return sizes
 
 
-def load_served(run: str, device: str = "cpu", n_a: int = 4, q: int = 1, weights: str = "auto") -> Served:
+def load_served(run: str, device: str = "cpu", n_a: int = 4, q: int = 1, weights: str = "auto",
+                guidance: float = 1.0) -> Served:
     from pipelines.evaluate import WEIGHTS
-    from pipelines.policy import Policy
+    from pipelines.policy import Policy, PolicyError
 
     policy = Policy.load(run, device=device, ema=WEIGHTS[weights])
-    return Served(policy, str(run), n_a, q, image_sizes_of(policy.meta))
+    if guidance != 1 and not policy.guidable:   # refused at start, not on the first request
+        raise PolicyError(f"--guidance {guidance:g}: {run} has no instruction tokens of its own to mask or was trained "
+                          f"with instruction_dropout = 0")
+    return Served(policy, str(run), n_a, q, image_sizes_of(policy.meta), guidance)
 
 
 # ---------------------------------------------------------------------------------------- client
@@ -458,11 +464,14 @@ class RemotePolicy:
     def reset(self, seed: int) -> None:
         self._call({"__ctrl__": "reset", "seed": int(seed)})
 
-    def act(self, images, state, instruction, *, embodiment=None, steps=4, q=1, mode="joint", scene=None):
+    def act(self, images, state, instruction, *, embodiment=None, steps=4, q=1, mode="joint", scene=None,
+            guidance=1.0):
         m = self.metadata
-        if mode != "joint" or steps != m["n_a"] or q != m["q"]:
-            raise ValueError(f"the server samples joint with N_A = {m['n_a']}, q = {m['q']} (dustdata serve "
-                             f"--n-a/--q); asked for {mode} with N_A = {steps}, q = {q}")
+        served = m.get("guidance", 1.0)
+        if mode != "joint" or steps != m["n_a"] or q != m["q"] or guidance != served:
+            raise ValueError(f"the server samples joint with N_A = {m['n_a']}, q = {m['q']}, guidance {served:g} "
+                             f"(dustdata serve --n-a/--q/--guidance); asked for {mode} with N_A = {steps}, q = {q}, "
+                             f"guidance {guidance:g}")
         obs = {"state": np.asarray(state, np.float32), "embodiment": embodiment}
         if self.privileged:
             obs["scene"] = np.asarray(scene, np.float32)
@@ -489,6 +498,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device (default %(default)s)")
     p.add_argument("--n-a", type=int, default=4, help="Euler steps of the actions, N_A (default %(default)s)")
     p.add_argument("--q", type=int, default=1, help="vision steps per action step (default %(default)s)")
+    p.add_argument("--guidance", type=float, default=1.0, metavar="W",
+                   help="classifier-free guidance on the instruction, as `dustdata eval --guidance` (a run trained "
+                        "with instruction_dropout > 0; default 1: off)")
     p.add_argument("--max-batch", type=int, default=8,
                    help="requests served in one forward pass at most (default %(default)s; 1: one at a time)")
     p.add_argument("--weights", choices=("auto", "ema", "raw"), default="auto",
@@ -506,11 +518,12 @@ def main(argv: list[str]) -> int:
     from pipelines import checkpoint
     from pipelines.policy import PolicyError
 
-    if args.n_a < 1 or args.q < 1 or args.max_batch < 1:
-        print("dustdata serve: error: --n-a, --q and --max-batch must be >= 1", file=sys.stderr)
+    if args.n_a < 1 or args.q < 1 or args.max_batch < 1 or not (math.isfinite(args.guidance) and args.guidance >= 0):
+        print("dustdata serve: error: --n-a, --q and --max-batch must be >= 1, --guidance a number >= 0",
+              file=sys.stderr)
         return 2
     try:
-        served = load_served(args.run, args.device, args.n_a, args.q, args.weights)
+        served = load_served(args.run, args.device, args.n_a, args.q, args.weights, args.guidance)
     except (checkpoint.CheckpointError, PolicyError, OSError) as exc:
         print(f"dustdata serve: error: {exc}", file=sys.stderr)
         return 2

@@ -299,6 +299,28 @@ def test_eval_through_the_server_equals_in_process(run, live, tmp_path):
         evaluate(run, out=tmp_path / "x", server="ws://127.0.0.1:1", **kw)
 
 
+def test_a_guided_server_equals_guided_evaluation_in_process(run, tmp_path):
+    from pipelines.policy import PolicyError
+
+    with pytest.raises(PolicyError, match="instruction_dropout = 0"):   # the plain run never learned without it
+        load_served(str(run), guidance=2.0)
+    cfg = load(base={"out": str(tmp_path / "cfg"), "preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0,
+                     "data": [{"path": str(run.parent / "emb")}], "instruction_dropout": 0.3})
+    Trainer(cfg).fit()
+    srv = Live(load_served(str(tmp_path / "cfg"), guidance=2.0))
+    try:
+        kw = dict(tasks=["press_button"], embodiment=CART, episodes=1, seeds=(0,), workers=1, guidance=2.0)
+        here = evaluate(tmp_path / "cfg", out=tmp_path / "here", **kw)
+        there = evaluate(tmp_path / "cfg", out=tmp_path / "there", server=srv.url, **kw)
+        assert [r["success"] for r in here["settings"][0]["episodes"]] == \
+            [r["success"] for r in there["settings"][0]["episodes"]]
+        assert here["settings"][0]["mean_nfe"] == 8 and there["config"]["guidance"] == 2.0
+        with pytest.raises(EvalError, match="samples with guidance 2"):
+            evaluate(tmp_path / "cfg", out=tmp_path / "x", server=srv.url, **{**kw, "guidance": 1.0})
+    finally:
+        srv.stop()
+
+
 def test_the_cli_serves_until_stopped_and_refuses_clearly(run, tmp_path):
     ready = tmp_path / "ready.json"
     proc = subprocess.Popen([sys.executable, "-m", "dustdata", "serve", str(run), "--port", "0", "--ready-file",
