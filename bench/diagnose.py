@@ -137,9 +137,13 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             # classifier-free guidance on the instruction (GUIDANCE): the head's choice between the candidates is a
             # small part of its velocity, and guidance scales what the instruction changes
             "binding_fuse2_cfg": ("tiny", {"scene": "binding", "instruction_dropout": 0.15,
-                                           "arch": {"cond_layers": 2, "cond_width": 128}})}
+                                           "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # binding_fuse2_demos100 with the instruction as MiniLM's token states (what vision reads) in place of the
+            # named colours' one-hots: the language half of the vision policy's binding, with exact objects
+            "binding_text_fuse2_demos100": ("tiny", {"scene": "binding_text", "demos": 100,
+                                                     "arch": {"cond_layers": 2, "cond_width": 128}})}
 BINDING_VARIANTS = ("binding", "binding_keyframe", "binding_fuse2", "binding_demos100",   # stage `binding`, in order
-                    "binding_fuse2_demos100", "binding_fuse2_cfg")
+                    "binding_fuse2_demos100", "binding_fuse2_cfg", "binding_text_fuse2_demos100")
 GUIDANCE = (2.0, 4.0)   # classifier-free guidance weights a run trained with instruction_dropout is also evaluated at
 BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learned100", "budget_film100",
                    "budget_keyframe100", "budget_binding", "budget_binding_fuse2", "budget_cfg100")
@@ -165,7 +169,7 @@ def data(out: Path) -> dict[str, Path]:
     return got
 
 
-def privileged(src: Path, dst: Path, binding: bool = False) -> Path:
+def privileged(src: Path, dst: Path, binding: bool | str = False) -> Path:
     import shutil
 
     from dustdata.sim.dustbench.privileged import annotate
@@ -296,15 +300,17 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
         d = tower_data(out, d, tower)
         base = tomllib.loads((CONFIGS / "demo_joint.toml").read_text())
         path = [str(d["robot-priv"] if condition == "privileged" else d["robot"])]
-        bind = change.get("scene") == "binding"   # the colour-and-instruction scene tokens (section 10)
+        # the colour-and-instruction scene tokens (section 10): the named colours, or the instruction's MiniLM tokens
+        bind = {"binding": True, "binding_text": "text"}.get(change.get("scene"), False)
+        tag = "bindtext" if bind == "text" else "bind"
         change = {k: v for k, v in change.items() if k != "scene"}
         if bind:
-            path = [str(privileged(d["robot"], out / "data" / "robot-bind", binding=True))]
+            path = [str(privileged(d["robot"], out / "data" / f"robot-{tag}", binding=bind))]
         if "demos" in change:   # the extra demos, recorded from the seeds after the first 25
             extra = change.pop("demos") - FULL.robot_episodes
             more = prepare(out, FULL, {"robot_more": Source("mcap", ROBOT, extra, FULL.robot_episodes)})["robot_more"]
             if condition == "privileged":
-                more = privileged(more, out / "data" / f"robot_more-{'bind' if bind else 'priv'}", binding=bind)
+                more = privileged(more, out / "data" / f"robot_more-{tag if bind else 'priv'}", binding=bind)
             path.append(str(more))
         if change.get("action_frame") == "relative":   # datasets prepared before stats.json had the relative frame
             for root in path:
@@ -817,6 +823,7 @@ def report(out: Path, args, seeds: list[int]) -> str:
              ("binding, 100 demos per task", "binding_demos100"),
              ("binding, 2 self-attention layers, 100 demos per task", "binding_fuse2_demos100"),
              ("binding_fuse2, instruction dropout 0.15", "binding_fuse2_cfg"),
+             ("binding_fuse2_demos100, the instruction as MiniLM's tokens", "binding_text_fuse2_demos100"),
              *((f"binding_fuse2, instruction dropout 0.15, guidance {w:g}", f"binding_fuse2_cfg/g{w:g}")
                for w in GUIDANCE))
             if (res := out / "eval" / run_dir(out, "dust", "privileged", 0, variant.split("/")[0]).name

@@ -203,10 +203,10 @@ class Rollouts:
         images = {cam: obs["images"][cam] for cam in self.policy.cameras if cam in obs["images"]}
         extra = {}
         if getattr(self.policy, "privileged", False):   # the ceiling: ground-truth scene tokens, no frames
-            from dustdata.sim.dustbench.privileged import BINDING_DIM, BINDING_TOKENS, observe
+            from dustdata.sim.dustbench.privileged import observe, scene_binding
 
             shape = getattr(getattr(self.policy, "layout", None), "scene", None)   # which scene tokens it was trained on
-            extra["scene"] = observe(env, binding=shape == (BINDING_TOKENS, BINDING_DIM))[0]
+            extra["scene"] = observe(env, binding=scene_binding(shape))[0]
         if self.guidance != 1:
             extra["guidance"] = self.guidance
         return np.asarray(self.policy.act(images, obs["state"], obs["instruction"], embodiment=self.embodiment,

@@ -12,8 +12,9 @@ from dustdata.samples import decode_npy
 from dustdata.shards.manifest import DatasetError, load_manifest
 from dustdata.shards.rewrite import add_members, read_samples
 from dustdata.sim.dustbench import cli, make_env
-from dustdata.sim.dustbench.privileged import BINDING_DIM, BINDING_FEATURES, BINDING_TOKENS, DIM, FEATURES, \
-    MAX_OBJECTS, PrivilegedError, episode_source, observe, replay
+from dustdata.sim.dustbench.privileged import BINDING_DIM, BINDING_FEATURES, BINDING_TEXT_DIM, BINDING_TEXT_FEATURES, \
+    BINDING_TEXT_TOKENS, BINDING_TOKENS, DIM, FEATURES, MAX_OBJECTS, TEXT_DIM, TEXT_TOKENS, PrivilegedError, \
+    episode_source, observe, replay, scene_binding
 from pipelines.config import ConfigError, load
 from pipelines.data import LoaderError, MixtureSpec, make_loader
 from pipelines.evaluate import evaluate
@@ -111,6 +112,40 @@ def test_the_binding_tokens_carry_colours_and_the_instructions_colours_not_roles
                       guidance=2.0)
     assert report["settings"][0]["overall"]["episodes"] == 1 and report["config"]["guidance"] == 2.0
     assert report["settings"][0]["mean_nfe"] == 8   # N_A = 4 steps, two evaluations each
+
+
+def test_the_text_binding_tokens_carry_the_instructions_minilm_tokens(datasets, tmp_path):
+    from dustdata.embed import load_text
+
+    tcol = {f: i for i, f in enumerate(BINDING_TEXT_FEATURES)}
+    bcol = {f: i for i, f in enumerate(BINDING_FEATURES)}
+    env = make_env("open_drawer", CART, 4)
+    env.reset(render=False)
+    tok, mask = observe(env, binding="text")
+    colours, _ = observe(env, binding=True)
+    assert tok.shape == (BINDING_TEXT_TOKENS, BINDING_TEXT_DIM) and BINDING_TEXT_FEATURES[-1] == "valid"
+    shared = [f for f in BINDING_TEXT_FEATURES if f in bcol]
+    np.testing.assert_array_equal(tok[:MAX_OBJECTS, [tcol[f] for f in shared]],
+                                  colours[:MAX_OBJECTS, [bcol[f] for f in shared]])   # the same objects
+    got = load_text().embed([env.instruction])
+    words = got["tokens"][0][got["mask"][0]][:TEXT_TOKENS].astype(np.float32)
+    rows = tok[MAX_OBJECTS:]
+    assert mask[MAX_OBJECTS:].tolist() == [True] * len(words) + [False] * (TEXT_TOKENS - len(words))
+    np.testing.assert_array_equal(rows[:len(words), tcol["text:0"]:tcol["text:0"] + TEXT_DIM], words)
+    assert rows[:len(words), tcol["instruction"]].all() and not tok[:MAX_OBJECTS, tcol["instruction"]].any()
+    assert scene_binding((BINDING_TEXT_TOKENS, BINDING_TEXT_DIM)) == "text" and scene_binding((MAX_OBJECTS, DIM)) is False
+    with pytest.raises(PrivilegedError, match="no DustBench scene tokens have shape"):
+        scene_binding((3, 3))
+    emb, _ = datasets   # by replay through the CLI, and a policy trained on them acts on the same layout
+    assert cli.main(["privileged", str(emb), "-o", str(tmp_path / "text"), "--binding-text"]) == 0
+    m = load_manifest(tmp_path / "text")["privileged"]
+    assert (m["tokens"], m["dim"], m["binding"]) == (BINDING_TEXT_TOKENS, BINDING_TEXT_DIM, "text")
+    Trainer(load(base={"out": str(tmp_path / "run"), "preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0,
+                       "condition": "privileged", "data": [{"path": str(tmp_path / "text")}]})).fit()
+    report = evaluate(tmp_path / "run", tasks=["open_drawer"], embodiment=CART, episodes=1, out=tmp_path / "eval")
+    assert report["settings"][0]["overall"]["episodes"] == 1
+    with pytest.raises(SystemExit):
+        cli.main(["privileged", str(emb), "-o", str(tmp_path / "both"), "--binding", "--binding-text"])
 
 
 def test_the_opened_drawer_shows_in_its_joint_over_the_episode(datasets):

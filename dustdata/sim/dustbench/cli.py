@@ -101,9 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("-o", "--out", type=Path, required=True, help="a new folder")
     v.add_argument("--binding", action="store_true", help="each object's colour instead of its role, and a last "
                    "token with the instruction's named colours: only the instruction's binding left to learn")
+    v.add_argument("--binding-text", action="store_true", help="as --binding, with the instruction as the text "
+                   "model's token states (MiniLM, as a vision policy reads it) instead of the named colours")
     args = p.parse_args(argv)
     if args.verb == "privileged":
-        return _privileged(args.dataset, args.out, args.binding)
+        if args.binding and args.binding_text:
+            p.error("--binding and --binding-text are two layouts: choose one")
+        return _privileged(args.dataset, args.out, "text" if args.binding_text else args.binding)
     if args.episodes < 1 or args.workers < 1:
         p.error("--episodes and --workers must be >= 1")
     if args.image_size < 16 or args.image_size % 2:
@@ -132,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _privileged(dataset: Path, out: Path, binding: bool = False) -> int:
+def _privileged(dataset: Path, out: Path, binding: bool | str = False) -> int:
     import sys
 
     from dustdata.shards.manifest import DatasetError
@@ -143,5 +147,6 @@ def _privileged(dataset: Path, out: Path, binding: bool = False) -> int:
     except (PrivilegedError, DatasetError) as exc:
         print(f"dustbench privileged: error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps({"out": str(out), "samples": m["totals"]["samples"], "privileged": m["privileged"]}))
+    info = {k: (len(v) if k == "features" else v) for k, v in m["privileged"].items()}   # the names are in the manifest
+    print(json.dumps({"out": str(out), "samples": m["totals"]["samples"], "privileged": info}))
     return 0

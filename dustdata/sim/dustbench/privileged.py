@@ -16,6 +16,11 @@ colour in place of its role, plus one last token holding the instruction's named
 on, then where it goes) as one-hots. Positions stay exact, so what is left to learn is the instruction's
 binding alone: which object the named colour picks out.
 
+`binding="text"` is the same objects with the instruction as MiniLM's token states instead (up to TEXT_TOKENS
+tokens, each with its `instruction` feature 1 and the text model's channels; the condition a vision policy reads
+its instruction from): the rung between `binding` (the named colours as clean one-hots) and vision, where only the
+frames are left to perceive.
+
 `annotate` gets the states by replaying each recorded episode in DustBench: the episode's seed and
 task (from its source file `<task>_<seed>.mcap`) lay out the scene, and the recorded actions are
 executed one per control step. The replayed robot state is checked against the recorded one at every
@@ -51,6 +56,13 @@ BINDING_FEATURES = (*(f"task:{t}" for t in TASK_NAMES), *(f"kind:{k}" for k in K
                     "x_dm", "y_dm", "z_dm", "sin_yaw", "cos_yaw", "joint", "valid")
 BINDING_DIM = len(BINDING_FEATURES)
 BINDING_TOKENS = MAX_OBJECTS + 1
+# `binding="text"`: the instruction as the text model's token states (MiniLM, 384 channels), "valid" kept last
+TEXT_TOKENS, TEXT_DIM = 16, 384
+BINDING_TEXT_FEATURES = (*(f for f in BINDING_FEATURES if not f.startswith("named") and f != "valid"),
+                         *(f"text:{i}" for i in range(TEXT_DIM)), "valid")
+BINDING_TEXT_DIM = len(BINDING_TEXT_FEATURES)
+BINDING_TEXT_TOKENS = MAX_OBJECTS + TEXT_TOKENS
+SCENES = {False: (MAX_OBJECTS, DIM), True: (BINDING_TOKENS, BINDING_DIM), "text": (BINDING_TEXT_TOKENS, BINDING_TEXT_DIM)}
 MEMBER = "privileged.npy"
 TRAVEL = {"drawer": 0.14, "button": 0.01}   # m: what `joint` is a fraction of
 REPLAY_TOL = 2e-3   # m (or closure): the largest gap allowed between a replayed and a recorded state
@@ -114,9 +126,21 @@ def _colours(env) -> list[str]:
     return list(lay["colours"])   # drawers, buttons
 
 
-def observe(env, binding: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def scene_binding(shape) -> bool | str:
+    """Which scene tokens a policy trained on tokens of this shape reads: False (roles), True (the named colours) or
+    "text" (the instruction's MiniLM tokens)."""
+    for binding, want in SCENES.items():
+        if tuple(shape) == want:
+            return binding
+    raise PrivilegedError(f"no DustBench scene tokens have shape {list(shape)} ({', '.join(map(str, SCENES.values()))})")
+
+
+def observe(env, binding: bool | str = False) -> tuple[np.ndarray, np.ndarray]:
     """The scene now as (tokens float32 [MAX_OBJECTS, DIM], mask bool [MAX_OBJECTS]); with `binding`,
-    [BINDING_TOKENS, BINDING_DIM] of BINDING_FEATURES (colours, no roles, and the instruction's token last)."""
+    [BINDING_TOKENS, BINDING_DIM] of BINDING_FEATURES (colours, no roles, and the instruction's token last); with
+    `binding="text"`, [BINDING_TEXT_TOKENS, BINDING_TEXT_DIM] (the instruction as MiniLM's token states)."""
+    if binding == "text":
+        return _observe_binding_text(env)
     if binding:
         return _observe_binding(env)
     tokens = np.zeros((MAX_OBJECTS, DIM), np.float32)
@@ -152,6 +176,36 @@ def _observe_binding(env) -> tuple[np.ndarray, np.ndarray]:
     return tokens, tokens[:, -1] > 0.5
 
 
+_TEXT = None   # the text model, loaded once per process
+
+
+def _instruction_tokens(instruction: str) -> np.ndarray:
+    """MiniLM's token states of the instruction (float32 [n <= TEXT_TOKENS, TEXT_DIM]), as `dustdata embed` stores them."""
+    global _TEXT
+    if _TEXT is None:
+        from dustdata.embed import load_text
+
+        _TEXT = load_text()
+        if _TEXT.dim != TEXT_DIM:
+            raise PrivilegedError(f"the text model has {_TEXT.dim} channels, the text binding tokens {TEXT_DIM}")
+    got = _TEXT.embed([instruction])
+    return got["tokens"][0][got["mask"][0]][:TEXT_TOKENS].astype(np.float32)
+
+
+def _observe_binding_text(env) -> tuple[np.ndarray, np.ndarray]:
+    col = {f: i for i, f in enumerate(BINDING_TEXT_FEATURES)}
+    tokens = np.zeros((BINDING_TEXT_TOKENS, BINDING_TEXT_DIM), np.float32)
+    objects, _ = _observe_binding(env)
+    old = {f: i for i, f in enumerate(BINDING_FEATURES)}
+    shared = [f for f in BINDING_TEXT_FEATURES if f in old]
+    tokens[:MAX_OBJECTS, [col[f] for f in shared]] = objects[:MAX_OBJECTS, [old[f] for f in shared]]
+    words = _instruction_tokens(env.instruction)
+    rows = tokens[MAX_OBJECTS:MAX_OBJECTS + len(words)]
+    rows[:, [col[f"task:{env.task}"], col["instruction"], col["valid"]]] = 1
+    rows[:, col["text:0"]:col["text:0"] + TEXT_DIM] = words
+    return tokens, tokens[:, -1] > 0.5
+
+
 SOURCE = re.compile(r"(?P<task>[a-z_]+)_(?P<seed>\d+)\.mcap$")
 
 
@@ -164,7 +218,7 @@ def episode_source(source: str) -> tuple[str, int]:
 
 
 def replay(task: str, embodiment: str, seed: int, states: np.ndarray, actions: np.ndarray, where: str = "",
-           binding: bool = False) -> tuple[np.ndarray, np.ndarray]:
+           binding: bool | str = False) -> tuple[np.ndarray, np.ndarray]:
     """Replay one recorded episode (states [T, d_s], actions [T, d_a]: the ones taken at each step) ->
     the privileged tokens [T, MAX_OBJECTS, DIM] and masks [T, MAX_OBJECTS] seen at each step."""
     from dustdata.sim.dustbench.env import make_env
@@ -187,9 +241,10 @@ def replay(task: str, embodiment: str, seed: int, states: np.ndarray, actions: n
     return np.stack(tokens), np.stack(masks)
 
 
-def annotate(dataset, out, binding: bool = False) -> dict:
+def annotate(dataset, out, binding: bool | str = False) -> dict:
     """Write `dataset` again into `out` with `{key}.privileged.npy` (float16 [MAX_OBJECTS, DIM]) per sample;
-    with `binding`, the colour-and-instruction tokens instead (float16 [BINDING_TOKENS, BINDING_DIM])."""
+    with `binding`, the colour-and-instruction tokens instead (float16 [BINDING_TOKENS, BINDING_DIM]); with
+    `binding="text"`, the colours and the instruction's MiniLM tokens ([BINDING_TEXT_TOKENS, BINDING_TEXT_DIM])."""
     from dustdata.samples import decode_npy, encode_npy
     from dustdata.shards.manifest import read_episodes
     from dustdata.shards.rewrite import add_members
@@ -215,8 +270,9 @@ def annotate(dataset, out, binding: bool = False) -> dict:
                 out_members[j] = {MEMBER: encode_npy(tok.astype(np.float16))}
         return out_members
 
-    info = {"source": "dustbench", "tokens": MAX_OBJECTS, "dim": DIM, "features": list(FEATURES)} if not binding \
-        else {"source": "dustbench", "tokens": BINDING_TOKENS, "dim": BINDING_DIM, "features": list(BINDING_FEATURES),
-              "binding": True}
+    features = {False: FEATURES, True: BINDING_FEATURES, "text": BINDING_TEXT_FEATURES}[binding]
+    tokens, dim = SCENES[binding]
+    info = {"source": "dustbench", "tokens": tokens, "dim": dim, "features": list(features),
+            **({"binding": binding} if binding else {})}
     return add_members(dataset, out, members, manifest_update={"privileged": info},
                        desc="replaying for privileged state")
