@@ -823,9 +823,9 @@ def report(out: Path, args, seeds: list[int]) -> str:
              ("binding, 100 demos per task", "binding_demos100"),
              ("binding, 2 self-attention layers, 100 demos per task", "binding_fuse2_demos100"),
              ("binding_fuse2, instruction dropout 0.15", "binding_fuse2_cfg"),
-             ("binding_fuse2_demos100, the instruction as MiniLM's tokens", "binding_text_fuse2_demos100"),
              *((f"binding_fuse2, instruction dropout 0.15, guidance {w:g}", f"binding_fuse2_cfg/g{w:g}")
-               for w in GUIDANCE))
+               for w in GUIDANCE),
+             ("binding_fuse2_demos100, the instruction as MiniLM's tokens", "binding_text_fuse2_demos100"))
             if (res := out / "eval" / run_dir(out, "dust", "privileged", 0, variant.split("/")[0]).name
                 / variant.partition("/")[2] / "results.json").exists()]
     if len(ceil) > 1:
