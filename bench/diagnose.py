@@ -833,7 +833,9 @@ def report(out: Path, args, seeds: list[int]) -> str:
                   "Exact object positions either way. `roles`: each token says which object the instruction names "
                   "(target, goal, other). `binding`: each token has the object's colour instead, and one more token "
                   "the instruction's named colours (`dustbench privileged --binding`), so the head must learn which "
-                  "object a colour word picks out, as a vision policy must, with nothing left to perceive.", "",
+                  "object a colour word picks out, as a vision policy must, with nothing left to perceive. The last row has the "
+                  "instruction as MiniLM's token states instead of the named colours (`--binding-text`), as the vision "
+                  "condition has it. Wall times beside other work are marked in the notes.", "",
                   "| scene tokens | " + " | ".join(TASKS) + " | " + " | ".join(CATEGORIES) + " | overall | train wall (s) |",
                   "|---|" + "---|" * (len(TASKS) + len(CATEGORIES) + 2)]
         for name, variant, row in ceil:
