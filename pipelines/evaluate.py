@@ -405,9 +405,10 @@ def evaluate(policy_spec, *, tasks=None, embodiment: str | None = None, episodes
         if served != guidance:
             raise EvalError(f"{server} samples with guidance {served:g} (dustdata serve --guidance); pass --guidance "
                             f"{served:g}")
-    elif guidance != 1 and not getattr(policy, "guidable", False):
-        raise EvalError(f"guidance {guidance:g}: the policy has no instruction tokens of its own to mask (the expert, "
-                        f"a VLM condition or role-labelled scene tokens) or was trained with instruction_dropout = 0")
+    elif guidance != 1:
+        why = getattr(policy, "guidance_refusal", "the policy has no instruction tokens of its own to mask (the expert)")
+        if why is not None:
+            raise EvalError(f"guidance {guidance:g}: {why}")
     if ensemble is not None:
         if not (math.isfinite(ensemble) and ensemble >= 0):
             raise EvalError(f"ensemble weight M must be a finite number >= 0, got {ensemble}")

@@ -211,10 +211,21 @@ class Policy:
         return rows
 
     @property
+    def guidance_refusal(self) -> str | None:
+        """Why `guidance` does not apply to this run, or None: the condition must have the instruction's own tokens
+        to mask, and the run must have been trained with `instruction_dropout`, so its velocity without them means
+        something."""
+        if self.instruction_channel is None:
+            return ("this run's condition has no tokens of the instruction's own to mask (a VLM's fused sequence, or "
+                    "role-labelled scene tokens)")
+        if not self.meta.get("config", {}).get("instruction_dropout", 0) > 0:
+            return ("this run was trained with instruction_dropout = 0, so it never learned to act without the "
+                    "instruction; train with instruction_dropout > 0 (e.g. 0.1)")
+        return None
+
+    @property
     def guidable(self) -> bool:
-        """Whether `guidance` applies: the condition has the instruction's own tokens to mask, and the run was trained
-        with `instruction_dropout`, so its velocity without them means something."""
-        return self.instruction_channel is not None and self.meta.get("config", {}).get("instruction_dropout", 0) > 0
+        return self.guidance_refusal is None
 
     @torch.no_grad()
     def act_batch(self, rows: list[dict], generators: list[torch.Generator] | None = None, *, steps: int = 4,
@@ -233,12 +244,8 @@ class Policy:
                  "future_mask": torch.zeros(b, dtype=torch.bool, device=dev),
                  "embodiment": torch.tensor([self.info[r["embodiment"]]["id"] for r in rows], device=dev)}
         if guidance != 1:
-            if not self.guidable:
-                raise PolicyError(f"guidance {guidance:g}: " + (
-                    "this run's condition has no tokens of the instruction's own to mask (a VLM's fused sequence, "
-                    "or role-labelled scene tokens)" if self.instruction_channel is None else
-                    "this run was trained with instruction_dropout = 0, so it never learned to act without the "
-                    "instruction; train with instruction_dropout > 0 (e.g. 0.1)"))
+            if self.guidance_refusal is not None:
+                raise PolicyError(f"guidance {guidance:g}: {self.guidance_refusal}")
             batch["cond_text"] = batch["cond"][..., self.instruction_channel] > 0.5
         out = self.model.sample(batch, steps=steps, q=q, mode=mode, generator=generators or [self.generator] * b,
                                 guidance=guidance)

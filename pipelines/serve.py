@@ -406,9 +406,8 @@ def load_served(run: str, device: str = "cpu", n_a: int = 4, q: int = 1, weights
     from pipelines.policy import Policy, PolicyError
 
     policy = Policy.load(run, device=device, ema=WEIGHTS[weights])
-    if guidance != 1 and not policy.guidable:   # refused at start, not on the first request
-        raise PolicyError(f"--guidance {guidance:g}: {run} has no instruction tokens of its own to mask or was trained "
-                          f"with instruction_dropout = 0")
+    if guidance != 1 and policy.guidance_refusal is not None:   # refused at start, not on the first request
+        raise PolicyError(f"--guidance {guidance:g}: {policy.guidance_refusal}")
     return Served(policy, str(run), n_a, q, image_sizes_of(policy.meta), guidance)
 
 

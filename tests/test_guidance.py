@@ -105,6 +105,8 @@ def test_only_a_run_trained_with_dropout_acts_and_evaluates_with_guidance(data, 
     assert chunk.shape == (guided.chunk, 8) and np.isfinite(chunk).all() and guided.last_nfe == 8
     with pytest.raises(PolicyError, match="trained with instruction_dropout = 0"):
         plain.act(images, np.zeros(8, np.float32), "pick up the cube", guidance=3.0)
+    with pytest.raises(EvalError, match="guidance 2: this run was trained with instruction_dropout = 0"):
+        evaluate(tmp_path / "plain", tasks=["press_button"], episodes=1, guidance=2.0, out=tmp_path / "e")
     with pytest.raises(EvalError, match="guidance 2: the policy has no instruction tokens"):
         evaluate("expert", tasks=["press_button"], episodes=1, guidance=2.0, out=tmp_path / "e")
     with pytest.raises(EvalError, match="guidance W must be a finite number"):
