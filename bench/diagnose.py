@@ -82,6 +82,18 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             # ... on grid 8 (12 x 12 pixel patches instead of 24 x 24): fewer objects share a token (note 33)
             "fuse2_grid8_demos100": ("tiny", {"demos": 100, "vision_grid": 8,
                                               "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # the frozen frame and text features ZCA-whitened by the training data's statistics (`arch.cond_whiten`),
+            # alone and with fuse2_demos100's change: a random tower's tokens are strongly anisotropic
+            "white": ("tiny", {"arch": {"cond_whiten": True}}),
+            # the frame tokens' grid cells given to the condition (`cond_positions`): attention over Phi_t is blind to
+            # the order of its rows, so where in the frame a token lies reached the head only through the tower's
+            # features (a linear read of the cell from one `tiny` token is right 84% of the time); alone, and with
+            # fuse2_demos100's change
+            "pos": ("tiny", {"cond_positions": True}),
+            "fuse2_demos100_pos": ("tiny", {"demos": 100, "cond_positions": True,
+                                            "arch": {"cond_layers": 2, "cond_width": 128}}),
+            "fuse2_demos100_white": ("tiny", {"demos": 100, "arch": {"cond_layers": 2, "cond_width": 128,
+                                                                   "cond_whiten": True}}),
             # stage `budget`: the issue's 30 minutes of 2 cores (~3500 steps on this machine, set by --budget-steps),
             # with an EMA of the weights so the same run is evaluated with its raw and its EMA weights
             "budget": ("tiny", {"ema": 0.999}),
@@ -141,9 +153,16 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             # binding_fuse2_demos100 with the instruction as MiniLM's token states (what vision reads) in place of the
             # named colours' one-hots: the language half of the vision policy's binding, with exact objects
             "binding_text_fuse2_demos100": ("tiny", {"scene": "binding_text", "demos": 100,
-                                                     "arch": {"cond_layers": 2, "cond_width": 128}})}
+                                                     "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... with the MiniLM token states ZCA-whitened by the training data's statistics (`arch.cond_whiten`):
+            # the five colour words share most of their direction (cosine ~0.45), whitened they differ as much as
+            # the words of the instruction do
+            "binding_text_fuse2_demos100_white": ("tiny", {"scene": "binding_text", "demos": 100,
+                                                           "arch": {"cond_layers": 2, "cond_width": 128,
+                                                                    "cond_whiten": True}})}
 BINDING_VARIANTS = ("binding", "binding_keyframe", "binding_fuse2", "binding_demos100",   # stage `binding`, in order
-                    "binding_fuse2_demos100", "binding_fuse2_cfg", "binding_text_fuse2_demos100")
+                    "binding_fuse2_demos100", "binding_fuse2_cfg", "binding_text_fuse2_demos100",
+                    "binding_text_fuse2_demos100_white")
 GUIDANCE = (2.0, 4.0)   # classifier-free guidance weights a run trained with instruction_dropout is also evaluated at
 BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learned100", "budget_film100",
                    "budget_keyframe100", "budget_binding", "budget_binding_fuse2", "budget_cfg100")
@@ -825,7 +844,8 @@ def report(out: Path, args, seeds: list[int]) -> str:
              ("binding_fuse2, instruction dropout 0.15", "binding_fuse2_cfg"),
              *((f"binding_fuse2, instruction dropout 0.15, guidance {w:g}", f"binding_fuse2_cfg/g{w:g}")
                for w in GUIDANCE),
-             ("binding_fuse2_demos100, the instruction as MiniLM's tokens", "binding_text_fuse2_demos100"))
+             ("binding_fuse2_demos100, the instruction as MiniLM's tokens", "binding_text_fuse2_demos100"),
+             ("... with those tokens whitened (`arch.cond_whiten`)", "binding_text_fuse2_demos100_white"))
             if (res := out / "eval" / run_dir(out, "dust", "privileged", 0, variant.split("/")[0]).name
                 / variant.partition("/")[2] / "results.json").exists()]
     if len(ceil) > 1:

@@ -26,6 +26,9 @@ def sincos_1d(n: int, dim: int) -> torch.Tensor:
     return out
 
 
+POS_FEATURES = 64   # sin-cos features of a frame token's grid cell (CondEncoder's positions)
+
+
 def sincos_2d(side: int, dim: int) -> torch.Tensor:
     """[side*side, dim] positions of a row-major grid: half the channels for the row, half for the column."""
     one = sincos_1d(side, dim // 2)
@@ -212,20 +215,95 @@ class FinalLayer(nn.Module):
 
 class CondEncoder(nn.Module):
     """LayerNorm of Phi_t, then optional self-attention layers over it (GR00T's vlln + vl_self_attention);
-    with `width` the tokens are first projected to that width (cheaper layers, and what the blocks read)."""
+    with `width` the tokens are first projected to that width (cheaper layers, and what the blocks read).
 
-    def __init__(self, cond_dim: int, layers: int, heads: int, width: int = 0):
+    With `whiten`, a fixed ZCA whitening of channel blocks comes first (`fit_whitening`: the training data's
+    mean and covariance of each block, over the tokens that carry it; saved with the weights as buffers). A
+    frozen tower's or text model's features are strongly anisotropic (MiniLM's colour words share most of
+    their direction); whitened, the directions that tell tokens apart are as large as the shared ones."""
+
+    def __init__(self, cond_dim: int, layers: int, heads: int, width: int = 0, whiten: bool = False,
+                 pos_cameras: int = 0, grid: int = 0):
         super().__init__()
+        if whiten:   # identity until fitted: block -1 marks channels left as they are
+            self.register_buffer("white_block", torch.full((cond_dim,), -1, dtype=torch.long))
+            self.register_buffer("white_shift", torch.zeros(cond_dim))
+            self.register_buffer("white_matrix", torch.eye(cond_dim))
+        self.whiten = whiten
         self.norm = nn.LayerNorm(cond_dim)
         self.proj = nn.Linear(cond_dim, width) if width else nn.Identity()
         d = width or cond_dim
+        # the first pos_cameras * grid^2 rows are frame tokens on a row-major grid per camera: each gets a learned
+        # map of its cell's fixed 2-D sin-cos position (ACT's positions over its image features), since attention
+        # over the condition is blind to the order of its rows
+        self.pos_rows = pos_cameras * grid * grid
+        if self.pos_rows:
+            self.register_buffer("pos_grid", sincos_2d(grid, POS_FEATURES).repeat(pos_cameras, 1), persistent=False)
+            self.pos = nn.Linear(POS_FEATURES, d)
         heads = math.gcd(d, heads)
         self.layers = nn.ModuleList(nn.TransformerEncoderLayer(d, heads, 4 * d, dropout=0.0, activation="gelu",
                                                                batch_first=True, norm_first=True)
                                     for _ in range(layers))
 
+    def whitened(self, cond: torch.Tensor) -> torch.Tensor:
+        """Each fitted block centred (on the tokens that carry it: a token all zero in a block stays zero
+        there) and multiplied by its whitening matrix; other channels as they are."""
+        if not self.whiten:
+            return cond
+        blocks = int(self.white_block.max()) + 1
+        if blocks == 0:
+            return cond
+        shift = torch.zeros_like(cond)
+        for b in range(blocks):
+            inside = self.white_block == b
+            carries = (cond[..., inside] != 0).any(-1, keepdim=True)
+            shift = shift + carries * (self.white_shift * inside).to(cond.dtype)
+        return (cond - shift) @ self.white_matrix.to(cond.dtype)
+
+    @torch.no_grad()
+    def fit_whitening(self, batches, blocks: list[tuple[int, int]], shrink: float = 0.1) -> dict:
+        """Fit the whitening of channel blocks [lo, hi) from `batches` of (cond [B, N, D_c], cond_mask [B, N]):
+        per block, the mean and covariance C = V diag(l) V^T of the real tokens that carry it, and
+        W = V diag(1 / sqrt(l + shrink * mean(l))) V^T (ZCA with shrinkage: directions the data barely spans
+        are not blown up). -> per block, its token count and the effective rank of C."""
+        if not self.whiten:
+            raise ValueError("this condition encoder was built without whitening")
+        d = self.white_matrix.shape[0]
+        sums = [torch.zeros(hi - lo, dtype=torch.float64) for lo, hi in blocks]
+        outer = [torch.zeros(hi - lo, hi - lo, dtype=torch.float64) for lo, hi in blocks]
+        counts = [0] * len(blocks)
+        for cond, mask in batches:
+            flat = cond.reshape(-1, d)[mask.reshape(-1).bool()].double().cpu()
+            for i, (lo, hi) in enumerate(blocks):
+                x = flat[:, lo:hi]
+                x = x[(x != 0).any(-1)]
+                sums[i] += x.sum(0)
+                outer[i] += x.T @ x
+                counts[i] += len(x)
+        block = torch.full((d,), -1, dtype=torch.long)
+        shift, matrix, report = torch.zeros(d), torch.eye(d), []
+        for i, (lo, hi) in enumerate(blocks):
+            if counts[i] < 2:
+                raise ValueError(f"condition channels [{lo}, {hi}): {counts[i]} tokens carry them; "
+                                 f"too few to whiten")
+            mean = sums[i] / counts[i]
+            cov = outer[i] / counts[i] - torch.outer(mean, mean)
+            lam, vec = torch.linalg.eigh(cov)
+            lam = lam.clamp(min=0)
+            w = vec @ torch.diag(1 / torch.sqrt(lam + shrink * lam.mean())) @ vec.T
+            block[lo:hi], shift[lo:hi], matrix[lo:hi, lo:hi] = i, mean.float(), w.float()
+            report.append({"channels": [lo, hi], "tokens": counts[i],
+                           "effective_rank": round(float(lam.sum() ** 2 / (lam ** 2).sum().clamp(min=1e-30)), 1)})
+        self.white_block.copy_(block)
+        self.white_shift.copy_(shift)
+        self.white_matrix.copy_(matrix)
+        return {"blocks": report, "shrink": shrink}
+
     def forward(self, cond: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        cond = self.proj(self.norm(cond))
+        cond = self.proj(self.norm(self.whitened(cond)))
+        if self.pos_rows:
+            pos = self.pos(self.pos_grid.to(cond.dtype))
+            cond = torch.cat([cond[:, :self.pos_rows] + pos, cond[:, self.pos_rows:]], 1)
         for layer in self.layers:
             cond = layer(cond, src_key_padding_mask=~mask)
         return cond

@@ -24,6 +24,7 @@ class DustConfig:
     hidden: int = 128              # hidden width of the per-embodiment state/action encoders and decoders
     cond_layers: int = 0           # self-attention layers over the condition before the head (GR00T's vl_self_attention)
     cond_width: int = 0            # project the condition to this width first (0: keep D_c)
+    cond_whiten: bool = False      # ZCA-whiten the condition's frame and text channels by the training data's statistics
     future_tokens: int = 16        # learnable future tokens of the GR00T-style DiT and FLARE
     num_embodiments: int = 8       # slots of the category-specific layers; embodiment ids must be below it
     # data dimensions
@@ -43,6 +44,9 @@ class DustConfig:
     # FiLM of the condition's frame tokens by the instruction (the mean of its text tokens), after the condition
     # encoder: the layout's sources (cameras + 1 for the text) when on, 0 off (encoders.CondFiLM)
     cond_film_sources: int = 0
+    # positions of the condition's frame tokens: the cameras whose grid^2 frame rows lead Phi_t get a learned map of
+    # their cell's 2-D sin-cos position added after the condition encoder's projection (0: none; blocks.CondEncoder)
+    cond_pos_cameras: int = 0
     # objective
     lambda_wm: float = 1.0
     lambda_align: float = 0.2      # FLARE's alignment weight

@@ -171,7 +171,8 @@ class Encoders(nn.Module):
         super().__init__()
         n, w = cfg.num_embodiments, cfg.width
         self.num_embodiments = n
-        self.cond = CondEncoder(cfg.cond_dim, cfg.cond_layers, cfg.heads, cfg.cond_width)
+        self.cond = CondEncoder(cfg.cond_dim, cfg.cond_layers, cfg.heads, cfg.cond_width, cfg.cond_whiten,
+                                cfg.cond_pos_cameras, cfg.grid)
         self.frames = PixelEncoder(cfg) if cfg.frame_cameras else None
         self.cond_film = CondFiLM(cfg) if cfg.cond_film_sources else None
         self.frame_aux = None

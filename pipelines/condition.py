@@ -160,6 +160,21 @@ def instruction_channel(layout: ConditionLayout, scene_features=None) -> int | N
     return layout.dim - 1
 
 
+def whitening_blocks(layout: ConditionLayout, scene_features=None) -> list[tuple[int, int]]:
+    """The channel blocks [lo, hi) of Phi_t that `arch.cond_whiten` whitens, each a frozen model's features:
+    the frame tokens' and the text tokens' channels (only the text's where a learned encoder writes the frame
+    rows), a VLM's token states, a scene's `text:*` features (DustBench's text binding tokens); none for
+    role- or colour-labelled scene tokens (one-hots, already as separable as they can be)."""
+    if layout.vlm is not None:
+        return [(0, layout.dim)]
+    if layout.scene is not None:
+        features = list(scene_features or [])
+        text = [i for i, f in enumerate(features) if f.startswith("text:")]
+        return [(text[0], text[-1] + 1)] if text else []
+    v, t = layout.vision_dim, layout.text_dim
+    return ([] if layout.pixels is not None else [(0, v)]) + [(v, v + t)]
+
+
 def scene_condition(tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Privileged scene tokens [..., N, D] (last channel 1 on real tokens) -> (cond float32, cond_mask bool)."""
     tokens = np.asarray(tokens, np.float32)

@@ -23,7 +23,7 @@ from dust_model import MODELS, PRESETS, DustConfig
 
 STAGES = ("pretrain", "finetune")
 ARCH_KEYS = ("width", "heads", "mmdit_layers", "dit_layers", "ff_mult", "hidden", "cond_layers", "cond_width",
-             "future_tokens", "num_embodiments", "lambda_wm", "lambda_align", "align_layer", "beta_s", "frame_width",
+             "cond_whiten", "future_tokens", "num_embodiments", "lambda_wm", "lambda_align", "align_layer", "beta_s", "frame_width",
              "frame_aux")
 
 
@@ -57,6 +57,7 @@ class TrainConfig:
     frame_shift: int = 4                           # learned: random-shift augmentation in pixels (0: none)
     frame_film: bool = False                       # learned: FiLM the encoder by the instruction (RT-1, BC-Z)
     cond_film: bool = False                        # FiLM every frame token of the condition by the instruction
+    cond_positions: bool = False                   # give the condition's frame tokens their grid cell's position
     keyframe_weight: float = 0.0                   # weight the action loss by what the state leaves unexplained,
                                                    # to this power (pipelines/keyframes.py; 0: uniform)
     instruction_dropout: float = 0.0               # drop the instruction's tokens from this fraction of samples,

@@ -31,12 +31,13 @@ import torch.distributed as dist
 
 from dust_model import DustConfig, build, parameter_count
 from pipelines import checkpoint
-from pipelines.condition import instruction_channel
+from pipelines.condition import instruction_channel, whitening_blocks
 from pipelines.config import ConfigError, TrainConfig, load
 from pipelines.data import LoaderError, MixtureSpec, loader_state, make_loader
 
 log = logging.getLogger("dustdata.train")
 WM_MODELS = ("dust", "dit_decoupled", "mmdit_joint")
+WHITEN_BATCHES = 64   # batches the condition's whitening is fitted on (arch.cond_whiten)
 
 
 class TrainError(RuntimeError):
@@ -131,8 +132,19 @@ class Trainer:
                 raise ConfigError(f"cond_film FiLMs frame tokens by the instruction: the {cfg.condition!r} condition "
                                   f"has no frame and text tokens")
             frames["cond_film_sources"] = len(info["cameras"]) + 1
+        if cfg.cond_positions:
+            lay = info["layout"]
+            if lay.scene is not None or lay.vlm is not None or lay.pixels is not None or not lay.cameras:
+                raise ConfigError(f"cond_positions gives the frozen tower's frame tokens their grid cell: the "
+                                  f"{cfg.condition!r} condition has none" + (" (a learned encoder's keypoints carry "
+                                  "their coordinates)" if lay.pixels is not None else ""))
+            frames["cond_pos_cameras"] = len(lay.cameras)
         features = {tuple((d.privileged or {}).get("features", ())) for src in self.spec.sources for d in src.datasets}
-        self.instruction_channel = instruction_channel(info["layout"], features.pop() if len(features) == 1 else None)
+        scene_features = features.pop() if len(features) == 1 else None
+        self.instruction_channel = instruction_channel(info["layout"], scene_features)
+        if self.cfg.arch.get("cond_whiten") and not whitening_blocks(info["layout"], scene_features):
+            raise ConfigError(f"arch.cond_whiten whitens frozen frame, text or VLM features: the {cfg.condition!r} "
+                              f"condition has none (its scene tokens are one-hots)")
         if cfg.instruction_dropout > 0 and self.instruction_channel is None:
             raise ConfigError(f"instruction_dropout masks the instruction's own tokens: the {cfg.condition!r} condition "
                               f"has none (a VLM fuses it with the frames; role-labelled scene tokens carry it in every "
@@ -158,6 +170,14 @@ class Trainer:
             data_state = self._resume(found[-1])
         elif cfg.init_from:
             self._init_from(cfg.init_from)
+        self.whitening = None
+        if self.model_cfg.cond_whiten:
+            if resume and found:
+                self.whitening = checkpoint.load_meta(found[-1]).get("whitening")
+            elif not cfg.init_from:   # an init_from run keeps its source's fitted whitening with its weights
+                self.whitening = self._fit_whitening(info["layout"], scene_features)
+                if self.ema is not None:   # the average starts from the fitted buffers, not the identity
+                    self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         self.loader = make_loader(self.spec, cfg.batch_size, num_workers=cfg.num_workers, seed=cfg.seed,
                                   rank=self.rank, world_size=self.world, shuffle=cfg.shuffle, resume=data_state)
         self.loss_module = LossModule(self.model)
@@ -185,7 +205,27 @@ class Trainer:
                 "layout": self.spec.layout.to_dict(), "embedder": self.spec.embedder,
                 "embodiments": self.spec.info()["embodiments"], "trained_embodiment_ids": self.trained_ids,
                 "world_size": self.world, "instruction_channel": self.instruction_channel,
+                **({"whitening": self.whitening} if self.whitening is not None else {}),
                 **({"vlm": self.spec.vlm} if self.spec.vlm is not None else {})}
+
+    def _fit_whitening(self, layout, scene_features) -> dict:
+        """The condition encoder's whitening, fitted on WHITEN_BATCHES batches of the mixture (every rank reads
+        the same ones, so every rank fits the same matrices)."""
+        blocks = whitening_blocks(layout, scene_features)
+        loader = make_loader(self.spec, self.cfg.batch_size, num_workers=0, seed=self.cfg.seed + 7919, rank=0,
+                             world_size=1, shuffle=self.cfg.shuffle)
+        it = iter(loader)
+        batches = ((b["cond"], b["cond_mask"]) for b in (next(it) for _ in range(WHITEN_BATCHES)))
+        try:
+            report = self.model.enc.cond.fit_whitening(batches, blocks)
+        except ValueError as exc:
+            raise ConfigError(f"arch.cond_whiten: {exc}") from None
+        del it, loader
+        if self.main:
+            log.warning("whitened the condition's channels %s from %d batches (effective ranks %s)",
+                        [b["channels"] for b in report["blocks"]], WHITEN_BATCHES,
+                        [b["effective_rank"] for b in report["blocks"]])
+        return report
 
     def _resume(self, ckpt: Path) -> dict:
         meta = checkpoint.load_meta(ckpt)
@@ -217,8 +257,11 @@ class Trainer:
         # so does a FiLM of the condition by the instruction (it starts as the identity)
         fresh_film = theirs["cond_film_sources"] == 0 and mine["cond_film_sources"] > 0
         film_keys = ("cond_film_sources",) if fresh_film else ()
+        # and the frame tokens' positions (a video-pretrained head without them learns them in finetuning)
+        fresh_pos = theirs["cond_pos_cameras"] == 0 and mine["cond_pos_cameras"] > 0
+        pos_keys = ("cond_pos_cameras",) if fresh_pos else ()
         diff = sorted(k for k in mine if mine[k] != theirs[k]
-                      and k not in ("lambda_wm", "lambda_align", *frame_keys, *film_keys))
+                      and k not in ("lambda_wm", "lambda_align", *frame_keys, *film_keys, *pos_keys))
         if diff:
             raise CheckpointMismatch(f"init_from {ckpt}: incompatible model ({', '.join(f'{k} {theirs.get(k)} vs {mine[k]}' for k in diff)}); "
                                      f"set max_state_dim/max_action_dim/vision_grid/arch to match the pretrained run")
@@ -229,6 +272,8 @@ class Trainer:
                 log.warning("init_from %s: it has no frame encoder; the learned one starts fresh", ckpt)
         if fresh_film:
             weights.update({k: v for k, v in self.model.state_dict().items() if k.startswith("enc.cond_film.")})
+        if fresh_pos:
+            weights.update({k: v for k, v in self.model.state_dict().items() if k.startswith("enc.cond.pos.")})
         self.model.load_state_dict(weights)
         before = set(meta["trained_embodiment_ids"])
         fresh = [i for i in self.embodiment_ids if i not in before]

@@ -140,8 +140,12 @@ def test_the_text_binding_tokens_carry_the_instructions_minilm_tokens(datasets, 
     assert cli.main(["privileged", str(emb), "-o", str(tmp_path / "text"), "--binding-text"]) == 0
     m = load_manifest(tmp_path / "text")["privileged"]
     assert (m["tokens"], m["dim"], m["binding"]) == (BINDING_TEXT_TOKENS, BINDING_TEXT_DIM, "text")
-    Trainer(load(base={"out": str(tmp_path / "run"), "preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0,
-                       "condition": "privileged", "data": [{"path": str(tmp_path / "text")}]})).fit()
+    t = Trainer(load(base={"out": str(tmp_path / "run"), "preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0,
+                           "condition": "privileged", "data": [{"path": str(tmp_path / "text")}],
+                           "arch": {"cond_whiten": True}}))
+    # arch.cond_whiten whitens the MiniLM channels of the instruction's rows, and nothing else
+    assert [b["channels"] for b in t.whitening["blocks"]] == [[tcol["text:0"], tcol["text:0"] + TEXT_DIM]]
+    t.fit()
     report = evaluate(tmp_path / "run", tasks=["open_drawer"], embodiment=CART, episodes=1, out=tmp_path / "eval")
     assert report["settings"][0]["overall"]["episodes"] == 1
     with pytest.raises(SystemExit):
@@ -209,6 +213,8 @@ def test_a_privileged_policy_trains_acts_on_the_scene_and_evaluates(datasets, tm
         Trainer(load(base={**cfg.to_dict(), "out": str(tmp_path / "film"), "cond_film": True}))
     with pytest.raises(ConfigError, match="instruction_dropout masks the instruction's own tokens"):   # roles
         Trainer(load(base={**cfg.to_dict(), "out": str(tmp_path / "drop"), "instruction_dropout": 0.1}))
+    with pytest.raises(ConfigError, match="arch.cond_whiten whitens frozen frame, text or VLM features"):   # one-hots
+        Trainer(load(base={**cfg.to_dict(), "out": str(tmp_path / "white"), "arch": {"cond_whiten": True}}))
     policy = Policy.load(tmp_path / "run")
     assert policy.privileged and policy.cameras == []
     env = make_env("press_button", CART, 4)
