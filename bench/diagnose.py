@@ -18,6 +18,9 @@ training budget (preset `small`, batch 32, lr 3e-4, --steps) and the same evalua
             wrist, grid 4 and 8) and the instruction's sentence vector to each object's xy, the named
             object's xy and the named object's identity; per task, fitted on the training demos and
             scored on held-out demos (seeds 30000.., other layouts).
+  setprobe  the same targets read from the frame tokens as the head reads them, an unordered set: one
+            cross-attention layer (the instruction's query) over the tokens, without and with each token's grid
+            cell (`cond_positions`); the ridge and MLP above read the flattened tokens, so they know the order.
   openloop  held-out action MSE (normalized units, 4 Euler steps) of each trained policy.
   budget    `dust` (--models) on both conditions for --budget-steps (the issue's 30 minutes of 2 cores),
             keeping an EMA of the weights; each run evaluated with its raw and with its EMA weights.
@@ -68,6 +71,7 @@ REPLAN = {"horizons": (1, 8), "ensembles": (0.0, 0.5), "noise": (4, 8)}
 HELD_OUT_SEED = 30_000
 HANDOVER = 4   # stage `which`: the expert drives the first control steps of every episode, then the vision policy
 LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
+SET_PROBE = {"width": 64, "heads": 4, "lr": 2e-3, "batch": 256, "epochs": 60}   # stage `setprobe`
 TOWER_FIT = {"steps": 1500, "batch_size": 64}   # dustdata tower fit's defaults otherwise (128 wide, 4 layers)
 # One change each against `base` (the reproduction's recipe), the same for every model: name -> (tower, config).
 VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": ("mae", {}),
@@ -447,18 +451,20 @@ def probe_table(dataset: Path, grid: int) -> dict:
     table = load_file(dataset / m["embedder"]["instructions"]["path"])["sentence"]
     index = json.loads((dataset / m["embedder"]["instructions"]["index"]).read_text())
     want = {"side.emb.npy", "wrist.emb.npy", "privileged.npy", "instruction.txt", "meta.json", "state.npy"}
-    feats, priv, tasks, eps, states = [], [], [], [], []
+    feats, priv, tasks, eps, states, toks, sents = [], [], [], [], [], [], []
     for shard in m["shards"]:
         for _, s in read_samples(dataset / shard["path"], lambda k, x: x in want):
-            frames = [pool_grid(decode_npy(s[f"{c}.emb.npy"]).astype(np.float32), grid).ravel() for c in ("side", "wrist")]
-            feats.append(np.concatenate([*frames, table[index[s["instruction.txt"].decode()]]]))
+            frames = [pool_grid(decode_npy(s[f"{c}.emb.npy"]).astype(np.float32), grid) for c in ("side", "wrist")]
+            sents.append(table[index[s["instruction.txt"].decode()]])
+            toks.append(np.concatenate(frames))
+            feats.append(np.concatenate([*(f.ravel() for f in frames), sents[-1]]))
             priv.append(decode_npy(s["privileged.npy"]).astype(np.float32))
             states.append(decode_npy(s["state.npy"]))
             meta = json.loads(s["meta.json"])
             eps.append(meta["episode"])
             tasks.append(meta["episode"].rsplit("_", 2)[0])
     return {"x": np.stack(feats), "priv": np.stack(priv), "task": np.array(tasks), "episode": np.array(eps),
-            "state": np.stack(states)}
+            "state": np.stack(states), "tokens": np.stack(toks), "sentence": np.stack(sents)}
 
 
 def targets(priv: np.ndarray) -> dict[str, np.ndarray]:
@@ -563,6 +569,92 @@ def probes(out: Path, d: dict[str, Path], tower: str = "tiny") -> dict:
                 per_task[task][name] = round(float((pred.argmax(1) == yb.argmax(1)).mean()), 3)
         rows["identity"] = per_task
         print(f"probe {tower} grid {grid}: {rows}", flush=True)
+        result["grids"][str(grid)] = rows
+    save(path, result)
+    return result
+
+
+def set_probe(tok_tr, sent_tr, y_tr, tok_te, sent_te, grid: int, positions: bool, seed: int = 0) -> np.ndarray:
+    """The policy's view of the frames: the frame tokens as an unordered set (standardized, each with its camera's
+    one-hot and, with `positions`, its cell's 2-D sin-cos position, as `cond_positions` gives the head), read by
+    one cross-attention layer whose query is the instruction's sentence vector, then an MLP of the readout and
+    the sentence. Minibatch AdamW, SET_PROBE's settings; the targets standardized."""
+    import torch
+    from torch import nn
+
+    from dust_model.blocks import POS_FEATURES, sincos_2d
+
+    cfg = SET_PROBE
+    n_tok = tok_tr.shape[1]
+    cams = n_tok // (grid * grid)
+    mu, sd = tok_tr.reshape(-1, tok_tr.shape[-1]).mean(0), tok_tr.reshape(-1, tok_tr.shape[-1]).std(0) + 1e-6
+    extra = [np.repeat(np.eye(cams, dtype=np.float32), grid * grid, 0)]
+    if positions:
+        extra.append(np.tile(sincos_2d(grid, POS_FEATURES).numpy(), (cams, 1)))
+    extra = np.concatenate(extra, 1)
+
+    def tokens(t):
+        return torch.tensor(np.concatenate([(t - mu) / sd, np.broadcast_to(extra, (len(t), *extra.shape))], -1),
+                            dtype=torch.float32)
+
+    mu_y, sd_y = y_tr.mean(0), y_tr.std(0) + 1e-6
+    torch.manual_seed(seed)
+
+    class Probe(nn.Module):
+        def __init__(self):
+            super().__init__()
+            w = cfg["width"]
+            self.tok = nn.Linear(tok_tr.shape[-1] + extra.shape[1], w)
+            self.query = nn.Linear(sent_tr.shape[-1], w)
+            self.attn = nn.MultiheadAttention(w, cfg["heads"], batch_first=True)
+            self.head = nn.Sequential(nn.Linear(w + sent_tr.shape[-1], 128), nn.GELU(), nn.Linear(128, y_tr.shape[1]))
+
+        def forward(self, t, q):
+            k = self.tok(t)
+            read = self.attn(self.query(q)[:, None], k, k, need_weights=False)[0][:, 0]
+            return self.head(torch.cat([read, q], -1))
+
+    net = Probe()
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg["lr"], weight_decay=0.05)
+    t_tr, q_tr = tokens(tok_tr), torch.tensor(sent_tr, dtype=torch.float32)
+    b_tr = torch.tensor((y_tr - mu_y) / sd_y, dtype=torch.float32)
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(cfg["epochs"]):
+        for idx in torch.randperm(len(t_tr), generator=g).split(cfg["batch"]):
+            opt.zero_grad()
+            nn.functional.mse_loss(net(t_tr[idx], q_tr[idx]), b_tr[idx]).backward()
+            opt.step()
+    net.eval()
+    with torch.no_grad():
+        return net(tokens(tok_te), torch.tensor(sent_te, dtype=torch.float32)).numpy() * sd_y + mu_y
+
+
+def set_probes(out: Path, d: dict[str, Path], tower: str = "tiny") -> dict:
+    """`set_probe` without and with positions, on the same split as `probes`: the gripper's xyz and the named
+    object's xy, held-out R^2, at each grid."""
+    from dustdata.sim.dustbench import TASKS
+
+    path = out / "diagnose" / f"setprobe-{tower}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    d = tower_data(out, d, tower)
+    result: dict = {"tower": tower, "settings": SET_PROBE, "grids": {}}
+    for grid in GRIDS:
+        tr, te = probe_table(d["robot-priv"], grid), probe_table(d["robot_heldout-priv"], grid)
+        target_tr = np.concatenate([targets(tr["priv"][tr["task"] == t])["target"] for t in TASKS])
+        target_te = np.concatenate([targets(te["priv"][te["task"] == t])["target"] for t in TASKS])
+        order_tr = np.concatenate([np.flatnonzero(tr["task"] == t) for t in TASKS])
+        order_te = np.concatenate([np.flatnonzero(te["task"] == t) for t in TASKS])
+        rows: dict = {}
+        for positions in (False, True):
+            name = "positions" if positions else "set"
+            ee = set_probe(tr["tokens"], tr["sentence"], tr["state"][:, :3], te["tokens"], te["sentence"], grid,
+                           positions)
+            rows[f"{name}_ee_r2"] = [round(r2(ee[:, [i]], te["state"][:, [i]]), 3) for i in range(3)]
+            tgt = set_probe(tr["tokens"][order_tr], tr["sentence"][order_tr], target_tr, te["tokens"][order_te],
+                            te["sentence"][order_te], grid, positions)
+            rows[f"{name}_target_r2"] = [round(r2(tgt[:, [i]], target_te[:, [i]]), 3) for i in range(2)]
+            print(f"set probe {tower} grid {grid} {name}: {rows}", flush=True)
         result["grids"][str(grid)] = rows
     save(path, result)
     return result
@@ -730,6 +822,21 @@ def report(out: Path, args, seeds: list[int]) -> str:
                     ident = " | ".join(f"{r['identity'][t][name]:.2f} ({r['identity'][t]['chance']:.2f})" for t in ALL)
                     lines.append(f"| {pr['tower']} | {grid} | {name} | " + " | ".join(f"{v:.2f}" for v in r[f"{name}_ee_r2"])
                                  + " | " + " | ".join(f"{v:.2f}" for v in r[f"{name}_target_r2"]) + f" | {ident} |")
+        lines.append("")
+    set_files = sorted(diag.glob("setprobe-*.json"))
+    if set_files:
+        lines += ["Beside them, the frame tokens as the policy's head reads them: an unordered set (each token "
+                  "standardized, with its camera's one-hot), read by one cross-attention layer whose query is the "
+                  "instruction's sentence vector, then an MLP; `set` without, `positions` with each token's grid "
+                  "cell as 2-D sin-cos features (what `cond_positions` adds). Same split and targets; minibatch "
+                  "AdamW " + ", ".join(f"{k} {v}" for k, v in SET_PROBE.items()) + ".", "",
+                  "| tower | grid | probe | gripper x | y | z | named object x | y |", "|---|---|---|---|---|---|---|---|"]
+        for f in set_files:
+            sp = json.loads(f.read_text())
+            for grid, r in sp["grids"].items():
+                for name in ("set", "positions"):
+                    lines.append(f"| {sp['tower']} | {grid} | {name} | " + " | ".join(
+                        f"{v:.2f}" for v in r[f"{name}_ee_r2"] + r[f"{name}_target_r2"]) + " |")
         lines.append("")
     changes = {v: json.loads(res.read_text())["settings"][0] for v in VARIANTS
                if (res := out / "eval" / run_dir(out, "dust", "vision", 0, v).name / "results.json").exists()}
@@ -980,6 +1087,10 @@ def main() -> int:
         if "harness" in stages:
             harness(args.out, d, args.episodes)
             report(args.out, args, seeds)
+        if "setprobe" in stages:   # the frame tokens as the head sees them: a set, with and without positions
+            for tower in args.towers.split(","):
+                set_probes(args.out, d, tower)
+                report(args.out, args, seeds)
         if "probes" in stages:
             for tower in args.towers.split(","):
                 probes(args.out, d, tower)
