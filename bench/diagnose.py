@@ -161,12 +161,16 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             # ... with the MiniLM token states ZCA-whitened by the training data's statistics (`arch.cond_whiten`):
             # the five colour words share most of their direction (cosine ~0.45), whitened they differ as much as
             # the words of the instruction do
+            # ... with the instruction as its words' one-hots (vocabulary and place, `--binding-words`) in the same
+            # 16 token rows: the text rung's control, between MiniLM's states and the named colours' one-hot token
+            "binding_words_fuse2_demos100": ("tiny", {"scene": "binding_words", "demos": 100,
+                                                      "arch": {"cond_layers": 2, "cond_width": 128}}),
             "binding_text_fuse2_demos100_white": ("tiny", {"scene": "binding_text", "demos": 100,
                                                            "arch": {"cond_layers": 2, "cond_width": 128,
                                                                     "cond_whiten": True}})}
 BINDING_VARIANTS = ("binding", "binding_keyframe", "binding_fuse2", "binding_demos100",   # stage `binding`, in order
                     "binding_fuse2_demos100", "binding_fuse2_cfg", "binding_text_fuse2_demos100",
-                    "binding_text_fuse2_demos100_white")
+                    "binding_text_fuse2_demos100_white", "binding_words_fuse2_demos100")
 GUIDANCE = (2.0, 4.0)   # classifier-free guidance weights a run trained with instruction_dropout is also evaluated at
 BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learned100", "budget_film100",
                    "budget_keyframe100", "budget_binding", "budget_binding_fuse2", "budget_cfg100")
@@ -324,8 +328,8 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
         base = tomllib.loads((CONFIGS / "demo_joint.toml").read_text())
         path = [str(d["robot-priv"] if condition == "privileged" else d["robot"])]
         # the colour-and-instruction scene tokens (section 10): the named colours, or the instruction's MiniLM tokens
-        bind = {"binding": True, "binding_text": "text"}.get(change.get("scene"), False)
-        tag = "bindtext" if bind == "text" else "bind"
+        bind = {"binding": True, "binding_text": "text", "binding_words": "words"}.get(change.get("scene"), False)
+        tag = {"text": "bindtext", "words": "bindwords"}.get(bind, "bind")
         change = {k: v for k, v in change.items() if k != "scene"}
         if bind:
             path = [str(privileged(d["robot"], out / "data" / f"robot-{tag}", binding=bind))]
@@ -952,7 +956,9 @@ def report(out: Path, args, seeds: list[int]) -> str:
              *((f"binding_fuse2, instruction dropout 0.15, guidance {w:g}", f"binding_fuse2_cfg/g{w:g}")
                for w in GUIDANCE),
              ("binding_fuse2_demos100, the instruction as MiniLM's tokens", "binding_text_fuse2_demos100"),
-             ("... with those tokens whitened (`arch.cond_whiten`)", "binding_text_fuse2_demos100_white"))
+             ("... with those tokens whitened (`arch.cond_whiten`)", "binding_text_fuse2_demos100_white"),
+             ("binding_fuse2_demos100, the instruction as its words' one-hots (`--binding-words`)",
+              "binding_words_fuse2_demos100"))
             if (res := out / "eval" / run_dir(out, "dust", "privileged", 0, variant.split("/")[0]).name
                 / variant.partition("/")[2] / "results.json").exists()]
     if len(ceil) > 1:

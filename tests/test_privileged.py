@@ -152,6 +152,30 @@ def test_the_text_binding_tokens_carry_the_instructions_minilm_tokens(datasets, 
         cli.main(["privileged", str(emb), "-o", str(tmp_path / "both"), "--binding", "--binding-text"])
 
 
+def test_the_word_binding_tokens_carry_the_instructions_words_and_places(datasets, tmp_path):
+    from dustdata.sim.dustbench.privileged import BINDING_WORDS_DIM, BINDING_WORDS_FEATURES, WORDS
+
+    wcol = {f: i for i, f in enumerate(BINDING_WORDS_FEATURES)}
+    env = make_env("press_button", CART, 4)
+    env.reset(render=False)
+    tok, mask = observe(env, binding="words")
+    text, text_mask = observe(env, binding="text")
+    said = env.instruction.split()
+    assert tok.shape == (BINDING_TEXT_TOKENS, BINDING_WORDS_DIM) and BINDING_WORDS_FEATURES[-1] == "valid"
+    assert set(said) <= set(WORDS)
+    assert mask[MAX_OBJECTS:].tolist() == [True] * len(said) + [False] * (TEXT_TOKENS - len(said))
+    assert mask[:MAX_OBJECTS].tolist() == text_mask[:MAX_OBJECTS].tolist()   # the same objects as the text layout
+    for i, w in enumerate(said):   # each word's row: its one-hot, its place, and the instruction's flags
+        row = tok[MAX_OBJECTS + i]
+        assert row[wcol[f"word:{w}"]] == 1 and row[wcol[f"place:{i}"]] == 1 and row[wcol["instruction"]] == 1
+        assert row[[j for f, j in wcol.items() if f.startswith(("word:", "place:"))]].sum() == 2
+    assert scene_binding(tok.shape) == "words"
+    emb, _ = datasets
+    assert cli.main(["privileged", str(emb), "-o", str(tmp_path / "words"), "--binding-words"]) == 0
+    m = load_manifest(tmp_path / "words")["privileged"]
+    assert (m["dim"], m["binding"], m["features"]) == (BINDING_WORDS_DIM, "words", list(BINDING_WORDS_FEATURES))
+
+
 def test_the_opened_drawer_shows_in_its_joint_over_the_episode(datasets):
     _, priv = datasets
     toks = [decode_npy(m["privileged.npy"]) for k, m in samples(priv) if k.startswith("open_drawer")]

@@ -103,11 +103,14 @@ def main(argv: list[str] | None = None) -> int:
                    "token with the instruction's named colours: only the instruction's binding left to learn")
     v.add_argument("--binding-text", action="store_true", help="as --binding, with the instruction as the text "
                    "model's token states (MiniLM, as a vision policy reads it) instead of the named colours")
+    v.add_argument("--binding-words", action="store_true", help="as --binding-text, with each word of the "
+                   "instruction as a one-hot of the task vocabulary and of its place (a learned word embedding's view)")
     args = p.parse_args(argv)
     if args.verb == "privileged":
-        if args.binding and args.binding_text:
-            p.error("--binding and --binding-text are two layouts: choose one")
-        return _privileged(args.dataset, args.out, "text" if args.binding_text else args.binding)
+        if args.binding + args.binding_text + args.binding_words > 1:
+            p.error("--binding, --binding-text and --binding-words are three layouts: choose one")
+        return _privileged(args.dataset, args.out,
+                           "text" if args.binding_text else "words" if args.binding_words else args.binding)
     if args.episodes < 1 or args.workers < 1:
         p.error("--episodes and --workers must be >= 1")
     if args.image_size < 16 or args.image_size % 2:

@@ -62,7 +62,17 @@ BINDING_TEXT_FEATURES = (*(f for f in BINDING_FEATURES if not f.startswith("name
                          *(f"text:{i}" for i in range(TEXT_DIM)), "valid")
 BINDING_TEXT_DIM = len(BINDING_TEXT_FEATURES)
 BINDING_TEXT_TOKENS = MAX_OBJECTS + TEXT_TOKENS
-SCENES = {False: (MAX_OBJECTS, DIM), True: (BINDING_TOKENS, BINDING_DIM), "text": (BINDING_TEXT_TOKENS, BINDING_TEXT_DIM)}
+# `binding="words"`: the instruction as its words, each a one-hot over DustBench's vocabulary (every word of the
+# task templates and the colours) and of its place in the sentence: what a policy learns from when its text
+# encoder is a learned word embedding instead of a frozen model's states (the text rung's control)
+WORDS = tuple(sorted({w for t in TASK_LIST for w in re.sub(r"\{\w+\}", " ", t.template).split()}
+                     | {"open", "close"} | set(COLOURS)))
+BINDING_WORDS_FEATURES = (*(f for f in BINDING_FEATURES if not f.startswith("named") and f != "valid"),
+                          *(f"word:{w}" for w in WORDS), "word:<unknown>", *(f"place:{i}" for i in range(TEXT_TOKENS)),
+                          "valid")
+BINDING_WORDS_DIM = len(BINDING_WORDS_FEATURES)
+SCENES = {False: (MAX_OBJECTS, DIM), True: (BINDING_TOKENS, BINDING_DIM), "text": (BINDING_TEXT_TOKENS, BINDING_TEXT_DIM),
+          "words": (BINDING_TEXT_TOKENS, BINDING_WORDS_DIM)}
 MEMBER = "privileged.npy"
 TRAVEL = {"drawer": 0.14, "button": 0.01}   # m: what `joint` is a fraction of
 REPLAY_TOL = 2e-3   # m (or closure): the largest gap allowed between a replayed and a recorded state
@@ -128,7 +138,7 @@ def _colours(env) -> list[str]:
 
 def scene_binding(shape) -> bool | str:
     """Which scene tokens a policy trained on tokens of this shape reads: False (roles), True (the named colours) or
-    "text" (the instruction's MiniLM tokens)."""
+    "text" (the instruction's MiniLM tokens) or "words" (its words as one-hots)."""
     for binding, want in SCENES.items():
         if tuple(shape) == want:
             return binding
@@ -139,8 +149,8 @@ def observe(env, binding: bool | str = False) -> tuple[np.ndarray, np.ndarray]:
     """The scene now as (tokens float32 [MAX_OBJECTS, DIM], mask bool [MAX_OBJECTS]); with `binding`,
     [BINDING_TOKENS, BINDING_DIM] of BINDING_FEATURES (colours, no roles, and the instruction's token last); with
     `binding="text"`, [BINDING_TEXT_TOKENS, BINDING_TEXT_DIM] (the instruction as MiniLM's token states)."""
-    if binding == "text":
-        return _observe_binding_text(env)
+    if binding in ("text", "words"):
+        return _observe_binding_text(env, binding)
     if binding:
         return _observe_binding(env)
     tokens = np.zeros((MAX_OBJECTS, DIM), np.float32)
@@ -192,17 +202,27 @@ def _instruction_tokens(instruction: str) -> np.ndarray:
     return got["tokens"][0][got["mask"][0]][:TEXT_TOKENS].astype(np.float32)
 
 
-def _observe_binding_text(env) -> tuple[np.ndarray, np.ndarray]:
-    col = {f: i for i, f in enumerate(BINDING_TEXT_FEATURES)}
-    tokens = np.zeros((BINDING_TEXT_TOKENS, BINDING_TEXT_DIM), np.float32)
+def _observe_binding_text(env, binding: str = "text") -> tuple[np.ndarray, np.ndarray]:
+    features = BINDING_TEXT_FEATURES if binding == "text" else BINDING_WORDS_FEATURES
+    col = {f: i for i, f in enumerate(features)}
+    tokens = np.zeros((BINDING_TEXT_TOKENS, len(features)), np.float32)
     objects, _ = _observe_binding(env)
     old = {f: i for i, f in enumerate(BINDING_FEATURES)}
-    shared = [f for f in BINDING_TEXT_FEATURES if f in old]
+    shared = [f for f in features if f in old]
     tokens[:MAX_OBJECTS, [col[f] for f in shared]] = objects[:MAX_OBJECTS, [old[f] for f in shared]]
-    words = _instruction_tokens(env.instruction)
+    if binding == "text":
+        words = _instruction_tokens(env.instruction)
+    else:   # one row per word: its one-hot in the vocabulary and its place
+        said = env.instruction.lower().split()[:TEXT_TOKENS]
+        words = np.zeros((len(said), len(features)), np.float32)
+        for i, w in enumerate(said):
+            words[i, [col.get(f"word:{w}", col["word:<unknown>"]), col[f"place:{i}"]]] = 1
     rows = tokens[MAX_OBJECTS:MAX_OBJECTS + len(words)]
     rows[:, [col[f"task:{env.task}"], col["instruction"], col["valid"]]] = 1
-    rows[:, col["text:0"]:col["text:0"] + TEXT_DIM] = words
+    if binding == "text":
+        rows[:, col["text:0"]:col["text:0"] + TEXT_DIM] = words
+    else:
+        rows += words
     return tokens, tokens[:, -1] > 0.5
 
 
@@ -270,7 +290,8 @@ def annotate(dataset, out, binding: bool | str = False) -> dict:
                 out_members[j] = {MEMBER: encode_npy(tok.astype(np.float16))}
         return out_members
 
-    features = {False: FEATURES, True: BINDING_FEATURES, "text": BINDING_TEXT_FEATURES}[binding]
+    features = {False: FEATURES, True: BINDING_FEATURES, "text": BINDING_TEXT_FEATURES,
+                "words": BINDING_WORDS_FEATURES}[binding]
     tokens, dim = SCENES[binding]
     info = {"source": "dustbench", "tokens": tokens, "dim": dim, "features": list(features),
             **({"binding": binding} if binding else {})}
