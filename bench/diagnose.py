@@ -829,7 +829,12 @@ def report(out: Path, args, seeds: list[int]) -> str:
         lines.append("")
     set_files = sorted(diag.glob("setprobe-*.json"))
     if set_files:
-        lines += ["Beside them, the frame tokens as the policy's head reads them: an unordered set (each token "
+        if not probe_files:   # the ridge and MLP tables are the earlier tables' (section 3 there)
+            lines += ["## 3. What the frozen features hold (the policy's view)", "",
+                      "The ridge and MLP probes are the earlier tables' section 3 (their result file was lost with "
+                      "its machine); they read the flattened tokens, so each token's place is known to them.", ""]
+        lines += [("Beside them, t" if probe_files else "Here t") + "he frame tokens as the policy's head reads them: "
+                  "an unordered set (each token "
                   "standardized, with its camera's one-hot), read by one cross-attention layer whose query is the "
                   "instruction's sentence vector, then an MLP; `set` without, `positions` with each token's grid "
                   "cell as 2-D sin-cos features (what `cond_positions` adds). Same split and targets; minibatch "
