@@ -165,12 +165,16 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             # 16 token rows: the text rung's control, between MiniLM's states and the named colours' one-hot token
             "binding_words_fuse2_demos100": ("tiny", {"scene": "binding_words", "demos": 100,
                                                       "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... for 3x the steps (cosine over 4500): is binding through a sequence of words learned slower, or not?
+            "binding_words_fuse2_demos100_steps4500": ("tiny", {"scene": "binding_words", "demos": 100, "steps": 4500,
+                                                                "arch": {"cond_layers": 2, "cond_width": 128}}),
             "binding_text_fuse2_demos100_white": ("tiny", {"scene": "binding_text", "demos": 100,
                                                            "arch": {"cond_layers": 2, "cond_width": 128,
                                                                     "cond_whiten": True}})}
 BINDING_VARIANTS = ("binding", "binding_keyframe", "binding_fuse2", "binding_demos100",   # stage `binding`, in order
                     "binding_fuse2_demos100", "binding_fuse2_cfg", "binding_text_fuse2_demos100",
-                    "binding_text_fuse2_demos100_white", "binding_words_fuse2_demos100")
+                    "binding_text_fuse2_demos100_white", "binding_words_fuse2_demos100",
+                    "binding_words_fuse2_demos100_steps4500")
 GUIDANCE = (2.0, 4.0)   # classifier-free guidance weights a run trained with instruction_dropout is also evaluated at
 BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learned100", "budget_film100",
                    "budget_keyframe100", "budget_binding", "budget_binding_fuse2", "budget_cfg100")
@@ -345,7 +349,7 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
         cfg = load(base={**base, "out": str(run), "model": model, "init_from": "", "steps": steps, "seed": seed,
                          "data": [{"path": path}], "log_every": 100,
                          "condition": "privileged" if condition == "privileged" else "embedded", **change})
-        print(f"\n== train {run.name}: {steps} steps", flush=True)
+        print(f"\n== train {run.name}: {cfg.steps} steps", flush=True)
         t0 = time.time()
         Trainer(cfg, resume=True).fit()
         (run / "wall_s.txt").write_text(f"{time.time() - t0:.0f}\n")
@@ -963,7 +967,8 @@ def report(out: Path, args, seeds: list[int]) -> str:
              ("binding_fuse2_demos100, the instruction as MiniLM's tokens", "binding_text_fuse2_demos100"),
              ("... with those tokens whitened (`arch.cond_whiten`)", "binding_text_fuse2_demos100_white"),
              ("binding_fuse2_demos100, the instruction as its words' one-hots (`--binding-words`)",
-              "binding_words_fuse2_demos100"))
+              "binding_words_fuse2_demos100"),
+             ("... the same for 4500 steps", "binding_words_fuse2_demos100_steps4500"))
             if (res := out / "eval" / run_dir(out, "dust", "privileged", 0, variant.split("/")[0]).name
                 / variant.partition("/")[2] / "results.json").exists()]
     if len(ceil) > 1:
