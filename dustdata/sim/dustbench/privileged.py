@@ -19,7 +19,9 @@ binding alone: which object the named colour picks out.
 `binding="text"` is the same objects with the instruction as MiniLM's token states instead (up to TEXT_TOKENS
 tokens, each with its `instruction` feature 1 and the text model's channels; the condition a vision policy reads
 its instruction from): the rung between `binding` (the named colours as clean one-hots) and vision, where only the
-frames are left to perceive.
+frames are left to perceive. `binding="words"` has the same rows as one-hots of each word in WORDS (the task
+templates' words and the colours) and of its place: the representation at its most separable, the layout the
+same.
 
 `annotate` gets the states by replaying each recorded episode in DustBench: the episode's seed and
 task (from its source file `<task>_<seed>.mcap`) lay out the scene, and the recorded actions are
