@@ -96,6 +96,10 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "pos": ("tiny", {"cond_positions": True}),
             "fuse2_demos100_pos": ("tiny", {"demos": 100, "cond_positions": True,
                                             "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... for 3x the steps: binding through the instruction's words took 4500 steps on the binding ceiling
+            # (12% -> 35%, `binding_words_fuse2_demos100_steps4500`)
+            "fuse2_demos100_pos_steps4500": ("tiny", {"demos": 100, "cond_positions": True, "steps": 4500,
+                                                      "arch": {"cond_layers": 2, "cond_width": 128}}),
             "fuse2_demos100_white": ("tiny", {"demos": 100, "arch": {"cond_layers": 2, "cond_width": 128,
                                                                    "cond_whiten": True}}),
             # stage `budget`: the 30 minutes of 2 cores (~3500 steps on this machine, set by --budget-steps),
