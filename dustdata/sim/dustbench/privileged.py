@@ -73,8 +73,8 @@ BINDING_WORDS_FEATURES = (*(f for f in BINDING_FEATURES if not f.startswith("nam
                           *(f"word:{w}" for w in WORDS), "word:<unknown>", *(f"place:{i}" for i in range(TEXT_TOKENS)),
                           "valid")
 BINDING_WORDS_DIM = len(BINDING_WORDS_FEATURES)
-SCENES = {False: (MAX_OBJECTS, DIM), True: (BINDING_TOKENS, BINDING_DIM), "text": (BINDING_TEXT_TOKENS, BINDING_TEXT_DIM),
-          "words": (BINDING_TEXT_TOKENS, BINDING_WORDS_DIM)}
+SCENES = {False: (MAX_OBJECTS, DIM), True: (BINDING_TOKENS, BINDING_DIM),
+          "text": (BINDING_TEXT_TOKENS, BINDING_TEXT_DIM), "words": (BINDING_TEXT_TOKENS, BINDING_WORDS_DIM)}
 MEMBER = "privileged.npy"
 TRAVEL = {"drawer": 0.14, "button": 0.01}   # m: what `joint` is a fraction of
 REPLAY_TOL = 2e-3   # m (or closure): the largest gap allowed between a replayed and a recorded state
@@ -150,7 +150,8 @@ def scene_binding(shape) -> bool | str:
 def observe(env, binding: bool | str = False) -> tuple[np.ndarray, np.ndarray]:
     """The scene now as (tokens float32 [MAX_OBJECTS, DIM], mask bool [MAX_OBJECTS]); with `binding`,
     [BINDING_TOKENS, BINDING_DIM] of BINDING_FEATURES (colours, no roles, and the instruction's token last); with
-    `binding="text"`, [BINDING_TEXT_TOKENS, BINDING_TEXT_DIM] (the instruction as MiniLM's token states)."""
+    `binding="text"`, [BINDING_TEXT_TOKENS, BINDING_TEXT_DIM] (the instruction as MiniLM's token states); with
+    `binding="words"`, [BINDING_TEXT_TOKENS, BINDING_WORDS_DIM] (its words and their places as one-hots)."""
     if binding in ("text", "words"):
         return _observe_binding_text(env, binding)
     if binding:
