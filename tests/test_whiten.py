@@ -53,6 +53,7 @@ def test_fitted_blocks_are_centred_and_decorrelated_where_tokens_carry_them():
     torch.testing.assert_close(torch.cov(text.T, correction=0), torch.eye(5), atol=1e-3, rtol=0)
     assert (out[0, :, 4:9] == 0).all() and (out[1, :, :4] == 0).all()   # a block a token lacks stays zero
     assert torch.equal(out[..., 9], cond[..., 9])
+    torch.testing.assert_close(enc(cond, mask), enc.norm(out))   # the forward pass reads the whitened tokens
     assert torch.equal(enc.whitened(torch.zeros(1, 3, 10)), torch.zeros(1, 3, 10))   # all-zero padding rows too
     # shrinkage: a direction the data does not span is not blown up
     flat = torch.zeros(1, 50, 10)
