@@ -71,6 +71,7 @@ REPLAN = {"horizons": (1, 8), "ensembles": (0.0, 0.5), "noise": (4, 8)}
 HELD_OUT_SEED = 30_000
 HANDOVER = 4   # stage `which`: the expert drives the first control steps of every episode, then the vision policy
 LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
+PATCH_PIXELS = 24   # stage `setprobe`, tower `patches`: each frame's cells pooled to 24 / grid pixels per side
 SET_PROBE = {"width": 64, "heads": 4, "lr": 2e-3, "batch": 256, "epochs": 60}   # stage `setprobe`
 TOWER_FIT = {"steps": 1500, "batch_size": 64}   # dustdata tower fit's defaults otherwise (128 wide, 4 layers)
 # One change each against `base` (the reproduction's recipe), the same for every model: name -> (tower, config).
@@ -100,6 +101,13 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             # (12% -> 35%, `binding_words_fuse2_demos100_steps4500`)
             "fuse2_demos100_pos_steps4500": ("tiny", {"demos": 100, "cond_positions": True, "steps": 4500,
                                                       "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # the condition's frames as ViT's patch embedding of the raw 96 x 96 frame (`frames = "patches"`: 4 x 4
+            # cells of 24 pixels, each area-averaged to 6 x 6, with its cell's position), a Linear trained with the
+            # head, in place of the frozen random tower's tokens (effective rank 4.1 of 64, note 38); the world-model
+            # target stays the `tiny` tokens. With fuse2_demos100_pos_steps4500's fusion, data and steps
+            "patches_fuse2_demos100_steps4500": ("tiny", {"demos": 100, "frames": "patches", "frame_size": 96,
+                                                          "patch_grid": 4, "patch_pool": 6, "steps": 4500,
+                                                          "arch": {"cond_layers": 2, "cond_width": 128}}),
             "fuse2_demos100_white": ("tiny", {"demos": 100, "arch": {"cond_layers": 2, "cond_width": 128,
                                                                    "cond_whiten": True}}),
             # stage `budget`: the issue's 30 minutes of 2 cores (~3500 steps on this machine, set by --budget-steps),
@@ -187,7 +195,7 @@ BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learne
 def frames_label(variant: str) -> str:
     """How a vision run's condition sees its frames, for the tables: frozen or learned, and its demos per task."""
     change = VARIANTS[variant][1]
-    label = "learned" if change.get("frames") == "learned" else "frozen"
+    label = {"learned": "learned", "patches": "raw patches"}.get(change.get("frames", ""), "frozen")
     label += ", FiLM'd by the instruction" if change.get("cond_film") else ""
     label += f", instruction dropout {change['instruction_dropout']:g}" if change.get("instruction_dropout") else ""
     return label + (f" ({change['demos']} demos per task)" if "demos" in change else "")
@@ -449,9 +457,23 @@ def precision(out: Path, d: dict[str, Path], run: Path, episodes: int) -> None:
 
 # ---------------------------------------------------------------------------------------- probes
 
-def probe_table(dataset: Path, grid: int) -> dict:
+def patch_tokens(jpeg: bytes, grid: int) -> np.ndarray:
+    """A frame as `frames = "patches"` gives it to the head, less the Linear: grid x grid cells, each area-averaged
+    to PATCH_PIXELS // grid pixels per side (6 x 6 at grid 4, 3 x 3 at grid 8 on 96 x 96), RGB in [-1, 1]
+    -> float32 [grid^2, 3 p^2]."""
+    from dustdata.samples import decode_jpeg
+
+    img = decode_jpeg(jpeg).astype(np.float32) / 127.5 - 1.0
+    s, p = img.shape[0], PATCH_PIXELS // grid
+    f = s // (grid * p)
+    img = img.reshape(grid * p, f, grid * p, f, 3).mean(axis=(1, 3))
+    return img.reshape(grid, p, grid, p, 3).transpose(0, 2, 1, 3, 4).reshape(grid * grid, -1)
+
+
+def probe_table(dataset: Path, grid: int, pixels: bool = False) -> dict:
     """Per sample: features (frame tokens of side + wrist at `grid`, the instruction's sentence vector),
-    the privileged tokens, the task and the episode."""
+    the privileged tokens, the task and the episode. With `pixels` the tokens are the frames' raw cells
+    (`patch_tokens`) instead of the frozen tower's."""
     from safetensors.numpy import load_file
 
     from dustdata.samples import decode_npy
@@ -463,10 +485,13 @@ def probe_table(dataset: Path, grid: int) -> dict:
     table = load_file(dataset / m["embedder"]["instructions"]["path"])["sentence"]
     index = json.loads((dataset / m["embedder"]["instructions"]["index"]).read_text())
     want = {"side.emb.npy", "wrist.emb.npy", "privileged.npy", "instruction.txt", "meta.json", "state.npy"}
+    if pixels:
+        want = (want - {"side.emb.npy", "wrist.emb.npy"}) | {"side.jpg", "wrist.jpg"}
     feats, priv, tasks, eps, states, toks, sents = [], [], [], [], [], [], []
     for shard in m["shards"]:
         for _, s in read_samples(dataset / shard["path"], lambda k, x: x in want):
-            frames = [pool_grid(decode_npy(s[f"{c}.emb.npy"]).astype(np.float32), grid) for c in ("side", "wrist")]
+            frames = [patch_tokens(s[f"{c}.jpg"], grid) if pixels else
+                      pool_grid(decode_npy(s[f"{c}.emb.npy"]).astype(np.float32), grid) for c in ("side", "wrist")]
             sents.append(table[index[s["instruction.txt"].decode()]])
             toks.append(np.concatenate(frames))
             feats.append(np.concatenate([*(f.ravel() for f in frames), sents[-1]]))
@@ -649,10 +674,11 @@ def set_probes(out: Path, d: dict[str, Path], tower: str = "tiny") -> dict:
     path = out / "diagnose" / f"setprobe-{tower}.json"
     if path.exists():
         return json.loads(path.read_text())
-    d = tower_data(out, d, tower)
+    pixels = tower == "patches"   # the raw frames' cells, as `frames = "patches"` gives them to the head
+    d = d if pixels else tower_data(out, d, tower)
     result: dict = {"tower": tower, "settings": SET_PROBE, "grids": {}}
     for grid in GRIDS:
-        tr, te = probe_table(d["robot-priv"], grid), probe_table(d["robot_heldout-priv"], grid)
+        tr, te = probe_table(d["robot-priv"], grid, pixels), probe_table(d["robot_heldout-priv"], grid, pixels)
         target_tr = np.concatenate([targets(tr["priv"][tr["task"] == t])["target"] for t in TASKS])
         target_te = np.concatenate([targets(te["priv"][te["task"] == t])["target"] for t in TASKS])
         order_tr = np.concatenate([np.flatnonzero(tr["task"] == t) for t in TASKS])
@@ -1081,7 +1107,8 @@ def main() -> int:
     p.add_argument("--seeds", type=int, default=1, help="training seeds of each ceiling run")
     p.add_argument("--stages", default=",".join(STAGES))
     p.add_argument("--models", default=",".join(MODELS))
-    p.add_argument("--towers", default="tiny", help="towers the probes read (tiny, mae)")
+    p.add_argument("--towers", default="tiny", help="towers the probes read (tiny, mae; the set probe also `patches`: "
+                   "the raw frames' cells, as `frames = \"patches\"` gives them)")
     p.add_argument("--variants", default="", help=f"stage `changes`: recipe changes to train and evaluate with "
                    f"`dust` on vision, each alone ({', '.join(v for v in VARIANTS if v != 'base')})")
     p.add_argument("--budget-steps", type=int, default=3500,

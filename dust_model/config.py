@@ -41,6 +41,10 @@ class DustConfig:
     frame_width: int = 32          # channels of its conv stack
     frame_film: bool = False       # FiLM its conv blocks by the instruction (the mean of its text tokens), as RT-1
     frame_aux: float = 0.0         # weight of an auxiliary MSE regression of the chunk from its keypoints (0: none)
+    # which encoder: "keypoints" (the conv stack and spatial softmax) or "patches" (ViT's patch embedding of the raw
+    # frame: sqrt(keypoints) x sqrt(keypoints) cells, each area-averaged to patch_pool x patch_pool pixels)
+    frame_encoder: str = "keypoints"
+    patch_pool: int = 4
     # FiLM of the condition's frame tokens by the instruction (the mean of its text tokens), after the condition
     # encoder: the layout's sources (cameras + 1 for the text) when on, 0 off (encoders.CondFiLM)
     cond_film_sources: int = 0

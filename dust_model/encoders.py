@@ -13,8 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dust_model.blocks import CategorySpecificLinear, CategorySpecificMLP, CondEncoder, TimestepEmbedder, sincos_1d, \
-    sincos_2d, timestep_features
+from dust_model.blocks import POS_FEATURES, CategorySpecificLinear, CategorySpecificMLP, CondEncoder, \
+    TimestepEmbedder, sincos_1d, sincos_2d, timestep_features
 from dust_model.config import DustConfig
 
 
@@ -51,7 +51,18 @@ class VisionDecoder(nn.Sequential):
         super().__init__(nn.Linear(cfg.width, cfg.width), nn.ReLU(), nn.Linear(cfg.width, cfg.vision_dim))
 
 
-class PixelEncoder(nn.Module):
+class FrameEncoder(nn.Module):
+    """A frame encoder trained with the head: `features` of each camera's frame -> [B, n_cams * keypoints,
+    feature_dim], then `project`: a Linear to the condition's channels plus a learned embedding of each row
+    (camera, row), zero where the frame is absent. Subclasses set cameras, keypoints (rows per camera), size, film,
+    text, feature_dim, out and embed."""
+
+    def project(self, feats: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
+        tokens = self.out(feats) + self.embed
+        return tokens if present is None else tokens * present.repeat_interleave(self.keypoints, 1)[..., None]
+
+
+class PixelEncoder(FrameEncoder):
     """A frame encoder trained with the head: a small conv stack (stride 4 overall, GroupNorm, ReLU) per frame,
     then a spatial softmax (robomimic's, after Levine et al. 2016) giving `keypoints` expected image
     positions per camera, each with the feature map's average under its own attention.
@@ -90,17 +101,18 @@ class PixelEncoder(nn.Module):
         r = (torch.arange(side, dtype=torch.float32) + 0.5) / side * 2 - 1
         yy, xx = torch.meshgrid(r, r, indexing="ij")
         self.register_buffer("coords", torch.stack([xx.reshape(-1), yy.reshape(-1)], -1), persistent=False)
-        self.out = nn.Linear(2 + w, cfg.cond_dim)
+        self.feature_dim = 2 + w
+        self.out = nn.Linear(self.feature_dim, cfg.cond_dim)
         self.embed = nn.Parameter(0.02 * torch.randn(cfg.frame_cameras * k, cfg.cond_dim))
 
     def forward(self, pixels: torch.Tensor, present: torch.Tensor | None = None,
                 instruction: torch.Tensor | None = None) -> torch.Tensor:
         """present: bool [B, n_cams], the frames to encode (the others' tokens are zero: a camera a sample
         lacks, or one no dataset of the mixture has, costs nothing). instruction: [B, D_t], with frame_film."""
-        return self.project(self.keypoint_features(pixels, present, instruction), present)
+        return self.project(self.features(pixels, present, instruction), present)
 
-    def keypoint_features(self, pixels: torch.Tensor, present: torch.Tensor | None = None,
-                          instruction: torch.Tensor | None = None) -> torch.Tensor:
+    def features(self, pixels: torch.Tensor, present: torch.Tensor | None = None,
+                 instruction: torch.Tensor | None = None) -> torch.Tensor:
         """-> [B, n_cams * keypoints, 2 + w]: each keypoint's expected (x, y) and the features under it."""
         b, n, s = pixels.shape[0], pixels.shape[1], pixels.shape[2]
         if n != self.cameras or s != self.size or pixels.shape[3] != self.size:
@@ -132,9 +144,56 @@ class PixelEncoder(nn.Module):
             feats = feats.new_zeros(b * n, *feats.shape[1:]).index_copy(0, keep, feats)
         return feats.reshape(b, n * self.keypoints, -1)
 
-    def project(self, feats: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
-        tokens = self.out(feats) + self.embed
-        return tokens if present is None else tokens * present.repeat_interleave(self.keypoints, 1)[..., None]
+
+class PatchEncoder(FrameEncoder):
+    """ViT's patch embedding over the raw frame, trained with the head, and nothing else: no conv stack, no frozen
+    tower. Each camera's S x S frame is cut into a g x g grid of cells (g^2 = `keypoints`, the rows it writes), each
+    cell area-averaged to p x p pixels (p = `patch_pool`; RGB in [-1, 1]); token (camera c, cell j) is a Linear of
+    those 3 p^2 values and the cell's fixed 2-D sin-cos position, plus a learned embedding of (c, j).
+
+    What a random frozen tower may blur (a cube's colour, a few pixels wide) reaches the head as it is in the frame:
+    p = 4 on 96 x 96 frames at g = 4 keeps 6 x 6-pixel averages. uint8 [B, n_cams, S, S, 3] -> [B, n_cams g^2, D_c].
+    """
+
+    def __init__(self, cfg: DustConfig):
+        super().__init__()
+        g, p = round(cfg.keypoints ** 0.5), cfg.patch_pool
+        if g * g != cfg.keypoints or p < 1 or cfg.frame_size % (g * p):
+            raise ValueError(f"patches: {cfg.keypoints} rows per camera must be a square grid g x g, and the frame "
+                             f"size {cfg.frame_size} a multiple of g * patch_pool ({g} x {p})")
+        if cfg.frame_film:
+            raise ValueError("frame_film FiLMs the keypoint encoder's conv blocks: the patch encoder has none")
+        self.cameras, self.keypoints, self.size, self.grid, self.pool = cfg.frame_cameras, g * g, cfg.frame_size, g, p
+        self.film = None
+        self.text = (cfg.vision_dim, cfg.cond_dim - cfg.frame_cameras - 1)   # the text channels of Phi_t
+        self.register_buffer("cells", sincos_2d(g, POS_FEATURES), persistent=False)
+        self.feature_dim = 3 * p * p + POS_FEATURES
+        self.out = nn.Linear(self.feature_dim, cfg.cond_dim)
+        self.embed = nn.Parameter(0.02 * torch.randn(cfg.frame_cameras * g * g, cfg.cond_dim))
+
+    def forward(self, pixels: torch.Tensor, present: torch.Tensor | None = None,
+                instruction: torch.Tensor | None = None) -> torch.Tensor:
+        return self.project(self.features(pixels, present), present)
+
+    def features(self, pixels: torch.Tensor, present: torch.Tensor | None = None,
+                 instruction: torch.Tensor | None = None) -> torch.Tensor:
+        """-> [B, n_cams g^2, 3 p^2 + POS_FEATURES]: each cell's pooled pixels and its position (zeros for a frame
+        not present)."""
+        b, n, s = pixels.shape[0], pixels.shape[1], pixels.shape[2]
+        if n != self.cameras or s != self.size or pixels.shape[3] != self.size:
+            raise ValueError(f"frames of shape {list(pixels.shape)}: the frame encoder takes "
+                             f"[B, {self.cameras}, {self.size}, {self.size}, 3]")
+        g, p = self.grid, self.pool
+        x = pixels.reshape(b * n, s, s, 3).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
+        x = F.avg_pool2d(x, s // (g * p))                                   # [m, 3, g p, g p]
+        x = x.reshape(b * n, 3, g, p, g, p).permute(0, 2, 4, 3, 5, 1).reshape(b * n, g * g, 3 * p * p)
+        feats = torch.cat([x, self.cells.to(x.dtype).expand(b * n, -1, -1)], -1)
+        if present is not None:
+            feats = feats * present.reshape(-1)[:, None, None].to(feats.dtype)
+        return feats.reshape(b, n * g * g, -1)
+
+
+FRAME_ENCODERS = {"keypoints": PixelEncoder, "patches": PatchEncoder}
 
 
 class CondFiLM(nn.Module):
@@ -173,14 +232,16 @@ class Encoders(nn.Module):
         self.num_embodiments = n
         self.cond = CondEncoder(cfg.cond_dim, cfg.cond_layers, cfg.heads, cfg.cond_width, cfg.cond_whiten,
                                 cfg.cond_pos_cameras, cfg.grid)
-        self.frames = PixelEncoder(cfg) if cfg.frame_cameras else None
+        if cfg.frame_encoder not in FRAME_ENCODERS:
+            raise ValueError(f"frame_encoder must be one of {', '.join(FRAME_ENCODERS)}, got {cfg.frame_encoder!r}")
+        self.frames = FRAME_ENCODERS[cfg.frame_encoder](cfg) if cfg.frame_cameras else None
         self.cond_film = CondFiLM(cfg) if cfg.cond_film_sources else None
         self.frame_aux = None
         if cfg.frame_cameras and cfg.frame_aux > 0:
             # robomimic's BC-MSE head on the keypoints, the instruction and the state: a direct, noise-free
             # gradient to the encoder (the flow loss gives it a weak one: the head can learn to ignore it)
             text = self.frames.text[1] - self.frames.text[0]
-            width = cfg.frame_cameras * cfg.keypoints * (2 + cfg.frame_width) + text + cfg.state_dim
+            width = cfg.frame_cameras * cfg.keypoints * self.frames.feature_dim + text + cfg.state_dim
             self.frame_aux = nn.Sequential(nn.Linear(width, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(),
                                            nn.Linear(256, cfg.chunk * cfg.action_dim))
         self.aux_weight = cfg.frame_aux
@@ -212,8 +273,7 @@ class Encoders(nn.Module):
                 lo, hi = self.frames.text
                 m = mask[:, rows:, None].to(cond.dtype)
                 instruction = (cond[:, rows:, lo:hi] * m).sum(1) / m.sum(1).clamp(min=1)
-            feats = self.frames.keypoint_features(batch["pixels"], present,
-                                                  instruction if self.frames.film is not None else None)
+            feats = self.frames.features(batch["pixels"], present, instruction if self.frames.film is not None else None)
             learned = self.frames.project(feats, present)
             if self.frame_aux is not None and self.training and "action" in batch:
                 x = torch.cat([feats.flatten(1), instruction, batch["state"] * batch["state_mask"]], -1)

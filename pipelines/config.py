@@ -49,12 +49,15 @@ class TrainConfig:
     cameras: list = field(default_factory=list)    # condition cameras; empty: all
     condition: str = "embedded"                    # embedded | live | privileged | vlm | vlm_live
     vision: str = ""                               # live mode: the frozen tower (load_vision spec)
-    # the condition's frames: "frozen" (the tower's tokens, the paper's) or "learned" (a keypoint conv encoder
-    # over the raw frames, trained with the head; the world-model target stays the frozen tower's tokens)
+    # the condition's frames: "frozen" (the tower's tokens, the paper's), "learned" (a keypoint conv encoder over
+    # the raw frames, trained with the head) or "patches" (ViT's patch embedding of the raw frames, trained with the
+    # head); either way the world-model target stays the frozen tower's tokens
     frames: str = "frozen"
-    frame_size: int = 64                           # learned: frames resized to this square
+    frame_size: int = 64                           # learned, patches: frames resized to this square
     keypoints: int = 16                            # learned: spatial-softmax keypoints per camera
-    frame_shift: int = 4                           # learned: random-shift augmentation in pixels (0: none)
+    patch_grid: int = 4                            # patches: cells per side (patch_grid^2 condition rows per camera)
+    patch_pool: int = 4                            # patches: each cell area-averaged to this many pixels per side
+    frame_shift: int = 4                           # learned, patches: random-shift augmentation in pixels (0: none)
     frame_film: bool = False                       # learned: FiLM the encoder by the instruction (RT-1, BC-Z)
     cond_film: bool = False                        # FiLM every frame token of the condition by the instruction
     cond_positions: bool = False                   # give the condition's frame tokens their grid cell's position
@@ -100,9 +103,14 @@ class TrainConfig:
                    f"action_frame must be 'absolute' or 'relative', got {self.action_frame!r}"),
                   (0 <= self.instruction_dropout < 1,
                    f"instruction_dropout is a fraction of the samples in [0, 1), got {self.instruction_dropout}"),
-                  (self.frames in ("frozen", "learned"), f"frames must be 'frozen' or 'learned', got {self.frames!r}"),
+                  (self.frames in ("frozen", "learned", "patches"),
+                   f"frames must be 'frozen', 'learned' or 'patches', got {self.frames!r}"),
                   (self.frame_size >= 16 and self.frame_size % 4 == 0 and self.keypoints >= 1 and self.frame_shift >= 0,
-                   "frame_size must be a multiple of 4 and >= 16, keypoints >= 1, frame_shift >= 0")]
+                   "frame_size must be a multiple of 4 and >= 16, keypoints >= 1, frame_shift >= 0"),
+                  (self.frames != "patches" or (self.patch_grid >= 1 and self.patch_pool >= 1
+                                                and self.frame_size % (self.patch_grid * self.patch_pool) == 0),
+                   f"frames = 'patches': frame_size ({self.frame_size}) must be a multiple of patch_grid x patch_pool "
+                   f"({self.patch_grid} x {self.patch_pool})")]
         for ok, message in checks:
             if not ok:
                 raise ConfigError(message)
@@ -112,6 +120,11 @@ class TrainConfig:
         if self.stage == "pretrain" and self.model == "groot_dit":
             raise ConfigError("stage 'pretrain' trains the world-model loss only; groot_dit has none "
                               "(use dust, dit_decoupled, mmdit_joint or flare)")
+
+    @property
+    def frame_rows(self) -> int:
+        """Condition rows per camera that a frame encoder trained with the head writes (0: frozen frames)."""
+        return {"frozen": 0, "learned": self.keypoints, "patches": self.patch_grid ** 2}[self.frames]
 
     def model_config(self, **dims) -> DustConfig:
         return DustConfig.from_dict({**PRESETS[self.preset].to_dict(), **self.arch, **dims})

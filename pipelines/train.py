@@ -67,8 +67,8 @@ def mixture_spec(cfg: TrainConfig, data: list[dict] | None = None) -> MixtureSpe
                                    max_state_dim=cfg.max_state_dim, max_action_dim=cfg.max_action_dim,
                                    vlm=cfg.vlm or None, vlm_layer=cfg.vlm_layer or None,
                                    trust_remote_code=cfg.trust_remote_code, action_frame=cfg.action_frame,
-                                   pixels=(cfg.frame_size, cfg.keypoints) if cfg.frames == "learned" else None,
-                                   shift=cfg.frame_shift if cfg.frames == "learned" else 0)
+                                   pixels=(cfg.frame_size, cfg.frame_rows) if cfg.frame_rows else None,
+                                   shift=cfg.frame_shift if cfg.frame_rows else 0)
 
 
 def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
@@ -125,7 +125,9 @@ class Trainer:
             raise ConfigError("the mixture has no state/action dims (action-free video): set max_state_dim and "
                               "max_action_dim to those of the robots you will finetune on, so the head fits them")
         frames = {} if not info["pixels"] else {"frame_cameras": len(info["cameras"]), "frame_size": info["pixels"][0],
-                                                "keypoints": info["pixels"][1], "frame_film": cfg.frame_film}
+                                                "keypoints": info["pixels"][1], "frame_film": cfg.frame_film,
+                                                "frame_encoder": "patches" if cfg.frames == "patches" else "keypoints",
+                                                "patch_pool": cfg.patch_pool}
         if cfg.cond_film:
             lay = info["layout"]
             if lay.scene is not None or lay.vlm is not None or not lay.cameras or not lay.text_dim:
@@ -252,7 +254,8 @@ class Trainer:
         theirs = {k: meta["model_config"].get(k, defaults[k]) for k in mine}   # keys added since: their defaults
         # a learned frame encoder the pretrained run did not have starts fresh (a video-pretrained head, say)
         fresh_frames = theirs["frame_cameras"] == 0 and mine["frame_cameras"] > 0
-        frame_keys = ("frame_cameras", "frame_size", "keypoints", "frame_width", "frame_film", "frame_aux") \
+        frame_keys = ("frame_cameras", "frame_size", "keypoints", "frame_width", "frame_film", "frame_aux",
+                      "frame_encoder", "patch_pool") \
             if fresh_frames else ()
         # so does a FiLM of the condition by the instruction (it starts as the identity)
         fresh_film = theirs["cond_film_sources"] == 0 and mine["cond_film_sources"] > 0

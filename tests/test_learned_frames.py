@@ -199,5 +199,5 @@ def test_a_learned_frames_run_trains_resumes_and_acts_as_its_loader_saw(data, tm
     head = Policy.load(tmp_path / "frozen").model.state_dict()
     got = t.model.state_dict()
     assert all(torch.equal(got[k], v) for k, v in head.items())
-    with pytest.raises(ConfigError, match="frames must be 'frozen' or 'learned'"):
+    with pytest.raises(ConfigError, match="frames must be 'frozen', 'learned' or 'patches'"):
         load(base={**base, "out": "x", "frames": "trained"})
