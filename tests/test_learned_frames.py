@@ -173,16 +173,13 @@ def test_the_auxiliary_head_regresses_the_chunk_from_the_keypoints_in_training_o
     assert model.enc._aux is None
 
 
-def test_a_learned_frames_run_trains_resumes_and_acts_as_its_loader_saw(data, tmp_path):
-    base = {"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}],
-            "frames": "learned", "frame_size": SIZE, "keypoints": 4, "frame_shift": 2, "frame_film": True}
-    Trainer(load(base={**base, "out": str(tmp_path / "run")})).fit()
-    policy = Policy.load(tmp_path / "run")
-    assert policy.layout.pixels == (SIZE, 4) and policy.cfg.frame_cameras == 2 and policy.cfg.frame_film
+def acts_as_its_loader_saw(policy, data) -> dict:
+    """The Policy's pixels and condition rows for a recorded sample equal the loader's (no shifts), and it acts;
+    -> that sample's images."""
     key, m = next(iter(members(data).items()))
     images = {cam: decode_jpeg(m[f"{cam}.jpg"]) for cam in policy.cameras}
     row = policy.prepare(images, np.zeros(8, np.float32), m["instruction.txt"].decode())
-    spec = MixtureSpec.from_config([{"path": str(data)}], pixels=(SIZE, 4))   # the loader without shifts
+    spec = MixtureSpec.from_config([{"path": str(data)}], pixels=policy.layout.pixels)   # the loader without shifts
     batch = next(b for b in take(spec, 12, batch_size=4) if key in b["keys"])
     i = batch["keys"].index(key)
     np.testing.assert_array_equal(row["pixels"], batch["pixels"][i].numpy())
@@ -190,6 +187,16 @@ def test_a_learned_frames_run_trains_resumes_and_acts_as_its_loader_saw(data, tm
     np.testing.assert_array_equal(row["cond_mask"], batch["cond_mask"][i].numpy())
     chunk = policy.act(images, np.zeros(8, np.float32), "pick up the cube")
     assert chunk.shape == (policy.chunk, 8) and np.isfinite(chunk).all()
+    return images
+
+
+def test_a_learned_frames_run_trains_resumes_and_acts_as_its_loader_saw(data, tmp_path):
+    base = {"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}],
+            "frames": "learned", "frame_size": SIZE, "keypoints": 4, "frame_shift": 2, "frame_film": True}
+    Trainer(load(base={**base, "out": str(tmp_path / "run")})).fit()
+    policy = Policy.load(tmp_path / "run")
+    assert policy.layout.pixels == (SIZE, 4) and policy.cfg.frame_cameras == 2 and policy.cfg.frame_film
+    images = acts_as_its_loader_saw(policy, data)
     one = policy.act({policy.cameras[0]: images[policy.cameras[0]]}, np.zeros(8, np.float32), "x")   # a camera missing
     assert np.isfinite(one).all()
     # a frozen-frames run as init_from: its head loads, the frame encoder starts fresh

@@ -2,19 +2,16 @@
 pixels and its position, a Linear trained with the head), end to end: the encoder, training, the Policy."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
 from dust_model import build as build_model, preset
 from dust_model.encoders import PatchEncoder
-from dustdata.samples import decode_jpeg
 from pipelines.config import ConfigError, load
-from pipelines.data import MixtureSpec
 from pipelines.policy import Policy
 from pipelines.train import Trainer
-from test_learned_frames import SIZE, model_batch
-from test_pipeline_data import build, members, take
+from test_learned_frames import SIZE, acts_as_its_loader_saw, model_batch
+from test_pipeline_data import build
 
 
 @pytest.fixture(scope="module")
@@ -78,15 +75,6 @@ def test_a_patches_run_trains_and_acts_as_its_loader_saw(data, tmp_path):
     policy = Policy.load(tmp_path / "run")
     assert policy.layout.pixels == (SIZE, 4) and policy.cfg.frame_encoder == "patches"
     assert isinstance(policy.model.enc.frames, PatchEncoder) and policy.model.enc.frames.pool == 4
-    key, m = next(iter(members(data).items()))
-    images = {cam: decode_jpeg(m[f"{cam}.jpg"]) for cam in policy.cameras}
-    row = policy.prepare(images, np.zeros(8, np.float32), m["instruction.txt"].decode())
-    spec = MixtureSpec.from_config([{"path": str(data)}], pixels=(SIZE, 4))   # the loader without shifts
-    batch = next(b for b in take(spec, 12, batch_size=4) if key in b["keys"])
-    i = batch["keys"].index(key)
-    np.testing.assert_array_equal(row["pixels"], batch["pixels"][i].numpy())
-    np.testing.assert_array_equal(row["cond"], batch["cond"][i].numpy())
-    chunk = policy.act(images, np.zeros(8, np.float32), "pick up the cube")
-    assert chunk.shape == (policy.chunk, 8) and np.isfinite(chunk).all()
+    acts_as_its_loader_saw(policy, data)
     with pytest.raises(ConfigError, match="multiple of patch_grid x patch_pool"):
         load(base={**base, "out": "x", "patch_pool": 3})
