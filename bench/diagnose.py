@@ -108,6 +108,10 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "patches_fuse2_demos100_steps4500": ("tiny", {"demos": 100, "frames": "patches", "frame_size": 96,
                                                           "patch_grid": 4, "patch_pool": 6, "steps": 4500,
                                                           "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... fuse2_demos100_pos_steps4500 for 3x the steps again, keeping an EMA of the weights (evaluated with
+            # it): does the vision policy learn the choice of object at all, given the steps?
+            "fuse2_demos100_pos_steps13500_ema": ("tiny", {"demos": 100, "cond_positions": True, "steps": 13500,
+                                                           "ema": 0.999, "arch": {"cond_layers": 2, "cond_width": 128}}),
             "fuse2_demos100_white": ("tiny", {"demos": 100, "arch": {"cond_layers": 2, "cond_width": 128,
                                                                    "cond_whiten": True}}),
             # stage `budget`: the 30 minutes of 2 cores (~3500 steps on this machine, set by --budget-steps),

@@ -11,6 +11,14 @@ sits in `none`. Prints one JSON object and writes it to --out.
 
     python bench/which_object.py out/diag/runs/dust-vision-budget_demos100-s0 --weights ema --episodes 10
 
+`--first N` measures the choice alone, the part of an episode where only the frames and the instruction can
+tell the policy where to go (every episode starts from the same home pose): the policy acts for its first N
+control steps only, and the episode counts as heading to the candidate whose direction from the gripper's start
+is nearest (largest cosine, in xy) to the way the gripper moved. Short, so many episodes per task are cheap:
+an estimate of the choice with a narrower interval than a closed-loop success rate of the same cost.
+
+    python bench/which_object.py expert --first 8 --episodes 30
+
 bench/diagnose.py's stage `which` runs it on the budget runs and writes the table of DIAGNOSIS.md section 9.
 """
 from __future__ import annotations
@@ -78,12 +86,36 @@ def episode(rollouts, task: str, seed: int, setting, expert_steps: int = 0) -> d
             "closest_cm": round(float(best.min()) * 100, 2), "dist_cm": (best * 100).round(2).tolist(), "steps": steps}
 
 
+def heading(rollouts, task: str, seed: int, setting, steps: int) -> dict:
+    """The policy's first `steps` control steps of an episode (its plans executed as in an evaluation); which
+    candidate the gripper's xy displacement points at (largest cosine with the direction to each candidate from
+    where the gripper started), and how far it moved."""
+    env, obs = rollouts.start(task, seed, render=True)
+    xy0, target = candidates(env)
+    start = env.robot.tcp(env.data)[:2].copy()
+    done, taken = False, 0
+    while taken < steps and not done:
+        actions = rollouts.act(obs, setting, env)[:rollouts.h]
+        for i, action in enumerate(actions[:steps - taken]):
+            taken += 1
+            obs, done, _ = env.step(action, render=i == len(actions) - 1)
+            if done:
+                break
+    moved = env.robot.tcp(env.data)[:2] - start
+    to = xy0 - start
+    cos = to @ moved / (np.linalg.norm(to, axis=1) * np.linalg.norm(moved) + 1e-9)
+    return {"seed": seed, "target": target, "heads": int(np.argmax(cos)), "cos": cos.round(3).tolist(),
+            "moved_cm": round(float(np.linalg.norm(moved)) * 100, 2), "steps": taken}
+
+
 def which(policy_spec, weights: str = "auto", tasks=tuple(CANDIDATES), episodes: int = 10, seed_set: int = 0,
-          reach_cm: float = 4.0, expert_steps: int = 0, log=None) -> dict:
+          reach_cm: float = 4.0, expert_steps: int = 0, log=None, first: int = 0) -> dict:
     """Every task's episodes (the evaluator's seeds, its default exec horizon k // 2, N_A = 4, q = 1) ->
     {"tasks": {task: {"target", "other", "none", "successes", "episodes": [per-episode records]}}, ...}; with
     expert_steps the scripted expert acts the first steps of every episode (a hand-over: the expert has set off
-    toward the named object, the policy goes on from there)."""
+    toward the named object, the policy goes on from there). With `first` N only the first N control steps:
+    {"tasks": {task: {"named", "other", "episodes"}}, "named", "episodes"}: how often the gripper set off toward
+    the named object (`heading`)."""
     from pipelines.evaluate import Rollouts, Setting, episode_seed, load_policy, resolve
 
     spec, info = resolve(str(policy_spec))
@@ -92,7 +124,18 @@ def which(policy_spec, weights: str = "auto", tasks=tuple(CANDIDATES), episodes:
     rollouts = Rollouts(policy, "dustbench_cartesian", 96, 4, 1 if expert else max(1, policy.chunk // 2))
     setting = Setting("joint", 1)
     report = {"policy": str(policy_spec), "checkpoint": info.get("checkpoint"), "weights": weights,
-              "reach_cm": reach_cm, "expert_steps": expert_steps, "tasks": {}}
+              "reach_cm": reach_cm, "expert_steps": expert_steps, "first": first, "tasks": {}}
+    if first:
+        for task in tasks:
+            rows = [heading(rollouts, task, episode_seed(seed_set, task, e), setting, first) for e in range(episodes)]
+            named = sum(r["heads"] == r["target"] for r in rows)
+            report["tasks"][task] = {"named": named, "other": len(rows) - named,
+                                     "chance": round(1 / len(rows[0]["cos"]), 3), "episodes": rows}
+            if log:
+                log(f"{task}: heads to the named object in {named} of {len(rows)}")
+        report["named"] = sum(r["named"] for r in report["tasks"].values())
+        report["episodes"] = episodes * len(tasks)
+        return report
     for task in tasks:
         rows = [episode(rollouts, task, episode_seed(seed_set, task, e), setting, expert_steps) for e in range(episodes)]
         count = {"target": 0, "other": 0, "none": 0}
@@ -115,11 +158,15 @@ def main() -> int:
     p.add_argument("--reach", type=float, default=4.0, help="cm: how near the gripper must come to count as reaching")
     p.add_argument("--expert-steps", type=int, default=0, help="the scripted expert acts the first N control steps "
                    "of every episode, then the policy (0: the policy throughout)")
+    p.add_argument("--first", type=int, default=0, help="only the first N control steps of every episode: which "
+                   "candidate the gripper sets off toward (0: whole episodes, which one it reaches)")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args()
     report = which(args.policy, args.weights, args.tasks.split(","), args.episodes, args.seed_set, args.reach,
-                   args.expert_steps, log=lambda line: print(line, file=sys.stderr, flush=True))
+                   args.expert_steps, log=lambda line: print(line, file=sys.stderr, flush=True), first=args.first)
     summary = {t: {k: v for k, v in r.items() if k != "episodes"} for t, r in report["tasks"].items()}
+    if args.first:
+        summary["all"] = {"named": report["named"], "episodes": report["episodes"]}
     print(json.dumps(summary))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

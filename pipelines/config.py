@@ -66,6 +66,10 @@ class TrainConfig:
     instruction_dropout: float = 0.0               # drop the instruction's tokens from this fraction of samples,
                                                    # so the policy also learns without it: what classifier-free
                                                    # guidance (`dustdata eval --guidance W`) needs
+    state_dropout: float = 0.0                     # drop the state from this fraction of samples (its mask zeroed),
+                                                   # so the policy must also act from the frames and the instruction
+                                                   # alone: ChauffeurNet's past-motion dropout against copycat
+                                                   # policies that carry on the way the arm is already going
     vlm: str = ""                                  # vlm_live: the frozen VLM's local folder (vlm:DIR or DIR)
     vlm_layer: int = 0                             # vlm_live: its LLM layer (1..N, negative from the end; 0: N // 2)
     trust_remote_code: bool = False                # vlm_live: run the VLM folder's own model code
@@ -103,6 +107,8 @@ class TrainConfig:
                    f"action_frame must be 'absolute' or 'relative', got {self.action_frame!r}"),
                   (0 <= self.instruction_dropout < 1,
                    f"instruction_dropout is a fraction of the samples in [0, 1), got {self.instruction_dropout}"),
+                  (0 <= self.state_dropout < 1,
+                   f"state_dropout is a fraction of the samples in [0, 1), got {self.state_dropout}"),
                   (self.frames in ("frozen", "learned", "patches"),
                    f"frames must be 'frozen', 'learned' or 'patches', got {self.frames!r}"),
                   (self.frame_size >= 16 and self.frame_size % 4 == 0 and self.keypoints >= 1 and self.frame_shift >= 0,

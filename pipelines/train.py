@@ -298,6 +298,9 @@ class Trainer:
             drop = torch.rand(batch["cond_mask"].shape[0], generator=self.generator, device=self.device)
             text = batch["cond"][..., self.instruction_channel] > 0.5
             batch["cond_mask"] = batch["cond_mask"] & ~(text & (drop < self.cfg.instruction_dropout)[:, None])
+        if self.cfg.state_dropout > 0:   # these samples must find their way from the frames and the instruction
+            drop = torch.rand(batch["state_mask"].shape[0], generator=self.generator, device=self.device)
+            batch["state_mask"] = batch["state_mask"] & (drop >= self.cfg.state_dropout)[:, None]
         if self.cfg.stage == "pretrain":
             batch["action_mask"] = torch.zeros_like(batch["action_mask"])
         return batch, wait

@@ -93,6 +93,22 @@ def test_dropout_masks_exactly_the_instructions_tokens_of_the_dropped_samples(da
         load(base={**base, "out": str(tmp_path / "bad"), "instruction_dropout": 1.0})
 
 
+def test_state_dropout_masks_the_whole_state_of_the_dropped_samples_only(data, tmp_path):
+    base = {"preset": "tiny", "steps": 2, "batch_size": 8, "num_workers": 0, "data": [{"path": str(data)}]}
+    t = Trainer(load(base={**base, "out": str(tmp_path / "drop"), "state_dropout": 0.5}))
+    batch, _ = t._batch(iter(t.loader))
+    raw = next(iter(Trainer(load(base={**base, "out": str(tmp_path / "raw")})).loader))   # the same stream
+    assert raw["state_mask"].any(1).all()
+    dropped = ~batch["state_mask"].any(1)
+    assert 0 < int(dropped.sum()) < len(dropped)   # some samples lost their state, not all
+    torch.testing.assert_close(batch["state_mask"], raw["state_mask"] & ~dropped[:, None])
+    assert torch.equal(batch["state"], raw["state"]) and torch.equal(batch["cond_mask"], raw["cond_mask"])
+    total, parts = t.loss_module(batch, t.generator)   # the state encoder reads state * mask: zeros
+    assert torch.isfinite(total)
+    with pytest.raises(ConfigError, match="state_dropout is a fraction"):
+        load(base={**base, "out": str(tmp_path / "bad"), "state_dropout": 1.0})
+
+
 def test_only_a_run_trained_with_dropout_acts_and_evaluates_with_guidance(data, tmp_path):
     base = {"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}]}
     Trainer(load(base={**base, "out": str(tmp_path / "plain")})).fit()
