@@ -34,6 +34,8 @@ training budget (preset `small`, batch 32, lr 3e-4, --steps) and the same evalua
   which     eval only: the privileged run and every budget vision run on the evaluation episodes, recording
             which object the gripper goes to: the named one, another of its kind, or none
             (bench/which_object.py): a policy that finds objects but not the named one shows there.
+  first     eval only: the expert and each --variants run for the first 8 control steps of 30 episodes per task:
+            which candidate the gripper sets off toward (`which_object.py --first`), the choice alone.
 
 Resumable: every finished piece (a run, an evaluation, a probe table) is kept under OUT and skipped;
 its small result files are copied into bench/diagnosis/ (committed), from which `--report-only` rewrites
@@ -69,6 +71,7 @@ PRECISION_CM = (1.0, 2.0, 4.0, 6.0)
 # (noise: the horizons run with one initial noise per episode)
 REPLAN = {"horizons": (1, 8), "ensembles": (0.0, 0.5), "noise": (4, 8)}
 HELD_OUT_SEED = 30_000
+FIRST, FIRST_EPISODES = 8, 30   # stage `first`: the first 8 control steps of 30 episodes per task (the choice alone)
 HANDOVER = 4   # stage `which`: the expert drives the first control steps of every episode, then the vision policy
 LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
 PATCH_PIXELS = 24   # stage `setprobe`, tower `patches`: each frame's cells pooled to 24 / grid pixels per side
@@ -108,6 +111,12 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "patches_fuse2_demos100_steps4500": ("tiny", {"demos": 100, "frames": "patches", "frame_size": 96,
                                                           "patch_grid": 4, "patch_pool": 6, "steps": 4500,
                                                           "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... with the state dropped from half the samples (`state_dropout`, ChauffeurNet's past-motion dropout):
+            # the vision policies set off toward a candidate at chance and then carry on (notes 24-25); without the
+            # state a sample's way must come from the frames and the instruction
+            "fuse2_demos100_pos_steps4500_sdrop50": ("tiny", {"demos": 100, "cond_positions": True, "steps": 4500,
+                                                              "state_dropout": 0.5,
+                                                              "arch": {"cond_layers": 2, "cond_width": 128}}),
             # ... fuse2_demos100_pos_steps4500 for 3x the steps again, keeping an EMA of the weights (evaluated with
             # it): does the vision policy learn the choice of object at all, given the steps?
             "fuse2_demos100_pos_steps13500_ema": ("tiny", {"demos": 100, "cond_positions": True, "steps": 13500,
@@ -774,6 +783,7 @@ def keep(out: Path) -> None:
     import shutil
 
     wanted = [*out.glob("diagnose/*.json"), *out.glob("eval/**/results.json"), *out.glob("eval/**/which.json"),
+              *out.glob("eval/**/heading.json"),
               *(f for name in ("summary.json", "wall_s.txt", "cpu.txt") for f in out.glob(f"runs/*/{name}"))]
     for f in wanted:
         dst = KEPT / f.relative_to(out)
@@ -1020,6 +1030,7 @@ def report(out: Path, args, seeds: list[int]) -> str:
                          + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} | "
                          f"{'' if '/' in variant else wall_of(run_dir(out, 'dust', 'privileged', 0, variant))} |")
         lines.append("")
+    lines += heading_table(out)
     notes = BENCH / "diagnosis_notes.md"
     if notes.exists():
         lines += [notes.read_text().rstrip(), ""]
@@ -1036,24 +1047,56 @@ def which_runs(out: Path, variants: list[str]) -> list[Path]:
     return [r for r in runs if (r / "summary.json").exists()]
 
 
-def which_file(out: Path, run: Path, expert_steps: int = 0) -> Path:
+def which_file(out: Path, run: Path | str, expert_steps: int = 0, first: int = 0) -> Path:
     """Where stage `which` writes a run's result: under its EMA weights where it kept them, else its raw ones
-    (`-expert4`: the expert drove the first 4 steps)."""
-    ema = json.loads((run / "run.json").read_text())["config"].get("ema", 0)
-    return (out / "eval" / run.name / "which" / (("ema" if ema else "raw") + (f"-expert{expert_steps}" if expert_steps
-                                                                               else "")) / "which.json")
+    (`-expert4`: the expert drove the first 4 steps); stage `first`'s `heading.json` beside it (`-first8`).
+    `run` "expert": the scripted expert's."""
+    name = run if isinstance(run, str) else run.name
+    ema = not isinstance(run, str) and json.loads((run / "run.json").read_text())["config"].get("ema", 0)
+    tail = f"-expert{expert_steps}" if expert_steps else f"-first{first}" if first else ""
+    return out / "eval" / name / "which" / (("ema" if ema else "raw") + tail) / ("heading.json" if first else "which.json")
 
 
-def which_stage(out: Path, run: Path, episodes: int, expert_steps: int = 0) -> None:
-    """Stage `which` for one run (its EMA weights where it kept them): bench/which_object.py on every task."""
+def which_stage(out: Path, run: Path | str, episodes: int, expert_steps: int = 0, first: int = 0) -> None:
+    """Stage `which` (or `first`, with `first` steps) for one run (its EMA weights where it kept them):
+    bench/which_object.py on every task."""
     from which_object import which
 
-    res = which_file(out, run, expert_steps)
+    res = which_file(out, run, expert_steps, first)
     if not res.exists():
-        print(f"\n== which object: {run.name} (expert steps {expert_steps})", flush=True)
+        print(f"\n== which object: {getattr(run, 'name', run)} (expert steps {expert_steps}, first {first})", flush=True)
         weights = res.parent.name.split("-")[0]
         save(res, which(run, weights, episodes=episodes, expert_steps=expert_steps,
-                        log=lambda line: print(line, flush=True)))
+                        log=lambda line: print(line, flush=True), first=first))
+
+
+def heading_table(out: Path) -> list[str]:
+    """Section 11 from the kept heading.json files (stage `first`)."""
+    from dustdata.sim.dustbench import TASKS
+    from pipelines.evaluate import wilson
+
+    found = sorted(out.glob("eval/*/which/*/heading.json"), key=lambda f: (f.parts[-4] != "expert", f))
+    if not found:
+        return []
+    lines = [f"## 11. The choice alone: which object does the gripper set off toward? (`bench/which_object.py "
+             f"--first {FIRST}`)", "",
+             f"Every episode starts from the same home pose, so the way the gripper sets off is the policy's choice of "
+             f"object, made from the frames and the instruction alone. The policy acts for the first {FIRST} control "
+             f"steps only ({FIRST / 10:g} s); the episode counts for the candidate whose "
+             f"direction from the gripper's start is nearest the way it moved. {FIRST_EPISODES} episodes per task (the "
+             f"evaluation seeds, then more of the same seed set). Chance: 1/3 for three cubes or buttons, 1/2 for two "
+             f"drawers or blocks, {100 * (3 / 3 + 3 / 2) / 6:.0f}% over the six tasks (push_zone always names block 0).",
+             "", "| run | weights | " + " | ".join(f"{t} named / episodes" for t in TASKS)
+             + " | named [95%] | gripper moved, median (cm) |", "|---|---|" + "---|" * (len(TASKS) + 2)]
+    for f in found:
+        r = json.loads(f.read_text())
+        lo, hi = wilson(r["named"], r["episodes"])
+        cells = [f"{r['tasks'][k]['named']}/{r['tasks'][k]['named'] + r['tasks'][k]['other']}" if k in r["tasks"]
+                 else "-" for k in TASKS]
+        lines.append(f"| {f.parts[-4]} | {f.parts[-2].split('-')[0]} | " + " | ".join(cells)
+                     + f" | {100 * r['named'] / r['episodes']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] | "
+                     f"{np.median([e['moved_cm'] for t in r['tasks'].values() for e in t['episodes']]):.1f} |")
+    return lines + [""]
 
 
 def which_table(out: Path, args) -> list[str]:
@@ -1202,6 +1245,11 @@ def main() -> int:
             for run in which_runs(args.out, args.budget_variants.split(",")):
                 for steps in (0, HANDOVER) if "-vision-" in run.name else (0,):
                     which_stage(args.out, run, args.episodes, steps)
+                    report(args.out, args, seeds)
+        if "first" in stages:   # eval only: the choice alone, the expert and each --variants run
+            for run in ["expert"] + [run_dir(args.out, "dust", "vision", 0, v) for v in args.variants.split(",") if v]:
+                if run == "expert" or (run / "summary.json").exists():
+                    which_stage(args.out, run, FIRST_EPISODES, first=FIRST)
                     report(args.out, args, seeds)
         if "replan" in stages:   # eval only: a budget run re-planned more or less often, and ensembled
             for variant in args.budget_variants.split(","):
