@@ -117,6 +117,11 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "fuse2_demos100_pos_steps4500_sdrop50": ("tiny", {"demos": 100, "cond_positions": True, "steps": 4500,
                                                               "state_dropout": 0.5,
                                                               "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... on 400 demos per task (seeds 0..399): 4x the layouts again. A set readout of the named object fits the
+            # training layouts and not new ones (notes 12, 40), and 4x the layouts lifted a readout from R^2 ~0.5 to
+            # ~0.75 (note 22): memorizing 100 layouts per task may still be easier than learning the binding
+            "fuse2_demos400_pos_steps4500": ("tiny", {"demos": 400, "cond_positions": True, "steps": 4500,
+                                                      "arch": {"cond_layers": 2, "cond_width": 128}}),
             # ... fuse2_demos100_pos_steps4500 for 3x the steps again, keeping an EMA of the weights (evaluated with
             # it): does the vision policy learn the choice of object at all, given the steps?
             "fuse2_demos100_pos_steps13500_ema": ("tiny", {"demos": 100, "cond_positions": True, "steps": 13500,
@@ -341,6 +346,17 @@ def harness(out: Path, d: dict[str, Path], episodes: int) -> dict:
 
 # --------------------------------------------------------------------------------------- ceiling
 
+def more_demos(out: Path, demos: int) -> dict[str, Path]:
+    """The demos per task beyond the first 25, embedded: `robot_more` (seeds 25..99), and past 100 per task
+    `robot_more<N>` (N more, seeds 100..)."""
+    if demos < 100:
+        raise SystemExit(f"demos = {demos}: a variant's demos per task are 100 or more")
+    srcs = {"robot_more": Source("mcap", ROBOT, 100 - FULL.robot_episodes, FULL.robot_episodes)}
+    if demos > 100:
+        srcs[f"robot_more{demos - 100}"] = Source("mcap", ROBOT, demos - 100, 100)
+    return prepare(out, FULL, srcs)
+
+
 def run_dir(out: Path, model: str, condition: str, seed: int, variant: str = "base") -> Path:
     return out / "runs" / f"{model}-{condition}{'' if variant == 'base' else '-' + variant}-s{seed}"
 
@@ -363,11 +379,10 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
         if bind:
             path = [str(privileged(d["robot"], out / "data" / f"robot-{tag}", binding=bind))]
         if "demos" in change:   # the extra demos, recorded from the seeds after the first 25
-            extra = change.pop("demos") - FULL.robot_episodes
-            more = prepare(out, FULL, {"robot_more": Source("mcap", ROBOT, extra, FULL.robot_episodes)})["robot_more"]
-            if condition == "privileged":
-                more = privileged(more, out / "data" / f"robot_more-{tag if bind else 'priv'}", binding=bind)
-            path.append(str(more))
+            for name, more in more_demos(out, change.pop("demos")).items():
+                if condition == "privileged":
+                    more = privileged(more, out / "data" / f"{name}-{tag if bind else 'priv'}", binding=bind)
+                path.append(str(more))
         if change.get("action_frame") == "relative":   # datasets prepared before stats.json had the relative frame
             for root in path:
                 ensure_relative_stats(Path(root))
