@@ -263,6 +263,7 @@ class Encoders(nn.Module):
     def condition(self, batch: dict) -> torch.Tensor:
         """Phi_t through the condition encoder; a learned frame encoder first writes the camera rows."""
         cond, mask = batch["cond"], batch["cond_mask"]
+        given = cond   # the loader's rows: which are text is read from these, not from what an encoder wrote
         if self.frames is not None:
             if "pixels" not in batch:
                 raise ValueError("this model encodes the frames itself: the batch needs `pixels` (uint8 frames)")
@@ -282,7 +283,7 @@ class Encoders(nn.Module):
                 self._aux = ((pred - batch["action"]) ** 2 * mk).sum() / mk.sum().clamp(min=1)
             cond = torch.cat([cond[:, :rows] + learned.to(cond.dtype), cond[:, rows:]], 1)
         out = self.cond(cond, mask)
-        return out if self.cond_film is None else self.cond_film(cond, mask, out)
+        return out if self.cond_film is None else self.cond_film(given, mask, out)
 
     def with_aux(self, total: torch.Tensor, parts: dict) -> tuple[torch.Tensor, dict]:
         """Add the frame encoder's auxiliary loss of this forward pass (if any) to a model's loss and parts."""

@@ -105,3 +105,23 @@ def test_a_film_run_trains_acts_and_starts_its_film_fresh_from_a_run_without_one
     # the other way round the head differs: refused, with the key
     with pytest.raises(Exception, match="cond_film_sources"):
         Trainer(load(base={**base, "out": str(tmp_path / "back"), "init_from": str(tmp_path / "film")}))
+
+
+def test_with_a_learned_frame_encoder_the_text_rows_are_the_loaders_whatever_the_encoder_writes():
+    from test_learned_frames import model_batch
+
+    for encoder in ("keypoints", "patches"):
+        cfg = preset("tiny", frame_cameras=2, frame_size=32, keypoints=4, frame_encoder=encoder, cond_film_sources=3)
+        torch.manual_seed(0)
+        enc = build_model("dust", cfg).enc
+        batch = model_batch(cfg, 3)
+        with torch.no_grad():
+            enc.frames.out.bias[-1] = 2.0   # the encoder's rows now carry the text source's channel
+            enc.cond_film.map.weight.normal_()
+            enc.cond_film.map.bias.normal_()
+        rows, mask = 2 * 4, batch["cond_mask"]
+        written = torch.cat([batch["cond"][:, :rows] + enc.frames(batch["pixels"], mask[:, :rows:4]),
+                             batch["cond"][:, rows:]], 1)
+        want = enc.cond_film(batch["cond"], mask, enc.cond(written, mask))
+        torch.testing.assert_close(enc.condition(batch), want)
+        assert not torch.allclose(want, enc.cond_film(written, mask, enc.cond(written, mask)))   # the check can fail
