@@ -901,7 +901,9 @@ def report(out: Path, args, seeds: list[int]) -> str:
                   "standardized, with its camera's one-hot), read by one cross-attention layer whose query is the "
                   "instruction's sentence vector, then an MLP; `set` without, `positions` with each token's grid "
                   "cell as 2-D sin-cos features (what `cond_positions` adds). Same split and targets; minibatch "
-                  "AdamW " + ", ".join(f"{k} {v}" for k, v in SET_PROBE.items()) + ".", "",
+                  "AdamW " + ", ".join(f"{k} {v}" for k, v in SET_PROBE.items()) + ". Tower `patches`: no tower, the "
+                  f"frames' raw cells, each area-averaged to {PATCH_PIXELS} / grid pixels per side (what "
+                  "`frames = \"patches\"` gives the head, before its Linear).", "",
                   "| tower | grid | probe | gripper x | y | z | named object x | y |", "|---|---|---|---|---|---|---|---|"]
         for f in set_files:
             sp = json.loads(f.read_text())
