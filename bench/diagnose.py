@@ -34,7 +34,8 @@ training budget (preset `small`, batch 32, lr 3e-4, --steps) and the same evalua
   which     eval only: the privileged run and every budget vision run on the evaluation episodes, recording
             which object the gripper goes to: the named one, another of its kind, or none
             (bench/which_object.py): a policy that finds objects but not the named one shows there.
-  first     eval only: the expert and each --variants run for the first 8 control steps of 30 episodes per task:
+  first     eval only: the expert and each --variants run (vision, or a binding variant's privileged run) for the
+            first 8 control steps of 30 episodes per task:
             which candidate the gripper sets off toward (`which_object.py --first`), the choice alone.
 
 Resumable: every finished piece (a run, an evaluation, a probe table) is kept under OUT and skipped;
@@ -1264,7 +1265,8 @@ def main() -> int:
                     which_stage(args.out, run, args.episodes, steps)
                     report(args.out, args, seeds)
         if "first" in stages:   # eval only: the choice alone, the expert and each --variants run
-            for run in ["expert"] + [run_dir(args.out, "dust", "vision", 0, v) for v in args.variants.split(",") if v]:
+            for run in ["expert"] + [run_dir(args.out, "dust", "privileged" if v in BINDING_VARIANTS else "vision", 0, v)
+                                     for v in args.variants.split(",") if v]:
                 if run == "expert" or (run / "summary.json").exists():
                     which_stage(args.out, run, FIRST_EPISODES, first=FIRST)
                     report(args.out, args, seeds)
