@@ -54,8 +54,21 @@ class VisionDecoder(nn.Sequential):
 class FrameEncoder(nn.Module):
     """A frame encoder trained with the head: `features` of each camera's frame -> [B, n_cams * keypoints,
     feature_dim], then `project`: a Linear to the condition's channels plus a learned embedding of each row
-    (camera, row), zero where the frame is absent. Subclasses set cameras, keypoints (rows per camera), size, film,
-    text, feature_dim, out and embed."""
+    (camera, row), zero where the frame is absent. Subclasses call `_rows` (cameras, keypoints: rows per camera,
+    size, text, feature_dim, out, embed) and set film."""
+
+    def _rows(self, cfg: DustConfig, rows: int, feature_dim: int) -> None:
+        """`rows` condition rows per camera of `feature_dim` features each, and their map to Phi_t's channels."""
+        self.cameras, self.keypoints, self.size = cfg.frame_cameras, rows, cfg.frame_size
+        self.text = (cfg.vision_dim, cfg.cond_dim - cfg.frame_cameras - 1)   # the text channels of Phi_t
+        self.feature_dim = feature_dim
+        self.out = nn.Linear(feature_dim, cfg.cond_dim)
+        self.embed = nn.Parameter(0.02 * torch.randn(cfg.frame_cameras * rows, cfg.cond_dim))
+
+    def _check(self, pixels: torch.Tensor) -> None:
+        if pixels.shape[1] != self.cameras or pixels.shape[2] != self.size or pixels.shape[3] != self.size:
+            raise ValueError(f"frames of shape {list(pixels.shape)}: the frame encoder takes "
+                             f"[B, {self.cameras}, {self.size}, {self.size}, 3]")
 
     def project(self, feats: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
         tokens = self.out(feats) + self.embed
@@ -79,20 +92,19 @@ class PixelEncoder(FrameEncoder):
         super().__init__()
         w, k = cfg.frame_width, cfg.keypoints
         g = math.gcd(8, w)
-        self.cameras, self.keypoints, self.size = cfg.frame_cameras, k, cfg.frame_size
         self.conv = nn.Sequential(
             nn.Conv2d(3, w // 2, 5, stride=2, padding=2), nn.GroupNorm(math.gcd(8, w // 2), w // 2), nn.ReLU(),
             nn.Conv2d(w // 2, w, 3, padding=1), nn.GroupNorm(g, w), nn.ReLU(),
             nn.Conv2d(w, w, 3, stride=2, padding=1), nn.GroupNorm(g, w), nn.ReLU(),
             nn.Conv2d(w, w, 3, padding=1))
-        self.text = (cfg.vision_dim, cfg.cond_dim - cfg.frame_cameras - 1)   # the text channels of Phi_t
         self.film = None
+        text = (cfg.vision_dim, cfg.cond_dim - cfg.frame_cameras - 1)   # the text channels of Phi_t
         if cfg.frame_film:
-            if self.text[1] <= self.text[0]:
+            if text[1] <= text[0]:
                 raise ValueError(f"frame_film needs text channels in the condition (cond_dim {cfg.cond_dim}, "
                                  f"vision_dim {cfg.vision_dim}, {cfg.frame_cameras} cameras)")
             widths = [m.num_channels for m in self.conv if isinstance(m, nn.GroupNorm)]
-            self.film = nn.ModuleList(nn.Linear(self.text[1] - self.text[0], 2 * c) for c in widths)
+            self.film = nn.ModuleList(nn.Linear(text[1] - text[0], 2 * c) for c in widths)
             for lin in self.film:
                 nn.init.zeros_(lin.weight), nn.init.zeros_(lin.bias)
         self.logits = nn.Conv2d(w, k, 1)
@@ -101,9 +113,7 @@ class PixelEncoder(FrameEncoder):
         r = (torch.arange(side, dtype=torch.float32) + 0.5) / side * 2 - 1
         yy, xx = torch.meshgrid(r, r, indexing="ij")
         self.register_buffer("coords", torch.stack([xx.reshape(-1), yy.reshape(-1)], -1), persistent=False)
-        self.feature_dim = 2 + w
-        self.out = nn.Linear(self.feature_dim, cfg.cond_dim)
-        self.embed = nn.Parameter(0.02 * torch.randn(cfg.frame_cameras * k, cfg.cond_dim))
+        self._rows(cfg, k, 2 + w)
 
     def forward(self, pixels: torch.Tensor, present: torch.Tensor | None = None,
                 instruction: torch.Tensor | None = None) -> torch.Tensor:
@@ -114,10 +124,8 @@ class PixelEncoder(FrameEncoder):
     def features(self, pixels: torch.Tensor, present: torch.Tensor | None = None,
                  instruction: torch.Tensor | None = None) -> torch.Tensor:
         """-> [B, n_cams * keypoints, 2 + w]: each keypoint's expected (x, y) and the features under it."""
+        self._check(pixels)
         b, n, s = pixels.shape[0], pixels.shape[1], pixels.shape[2]
-        if n != self.cameras or s != self.size or pixels.shape[3] != self.size:
-            raise ValueError(f"frames of shape {list(pixels.shape)}: the frame encoder takes "
-                             f"[B, {self.cameras}, {self.size}, {self.size}, 3]")
         flat = pixels.reshape(b * n, s, s, 3)
         keep = None if present is None or bool(present.all()) else present.reshape(-1).nonzero()[:, 0]
         x = (flat if keep is None else flat[keep]).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
@@ -163,13 +171,9 @@ class PatchEncoder(FrameEncoder):
                              f"size {cfg.frame_size} a multiple of g * patch_pool ({g} x {p})")
         if cfg.frame_film:
             raise ValueError("frame_film FiLMs the keypoint encoder's conv blocks: the patch encoder has none")
-        self.cameras, self.keypoints, self.size, self.grid, self.pool = cfg.frame_cameras, g * g, cfg.frame_size, g, p
-        self.film = None
-        self.text = (cfg.vision_dim, cfg.cond_dim - cfg.frame_cameras - 1)   # the text channels of Phi_t
+        self.grid, self.pool, self.film = g, p, None
         self.register_buffer("cells", sincos_2d(g, POS_FEATURES), persistent=False)
-        self.feature_dim = 3 * p * p + POS_FEATURES
-        self.out = nn.Linear(self.feature_dim, cfg.cond_dim)
-        self.embed = nn.Parameter(0.02 * torch.randn(cfg.frame_cameras * g * g, cfg.cond_dim))
+        self._rows(cfg, g * g, 3 * p * p + POS_FEATURES)
 
     def forward(self, pixels: torch.Tensor, present: torch.Tensor | None = None,
                 instruction: torch.Tensor | None = None) -> torch.Tensor:
@@ -179,10 +183,8 @@ class PatchEncoder(FrameEncoder):
                  instruction: torch.Tensor | None = None) -> torch.Tensor:
         """-> [B, n_cams g^2, 3 p^2 + POS_FEATURES]: each cell's pooled pixels and its position (zeros for a frame
         not present)."""
+        self._check(pixels)
         b, n, s = pixels.shape[0], pixels.shape[1], pixels.shape[2]
-        if n != self.cameras or s != self.size or pixels.shape[3] != self.size:
-            raise ValueError(f"frames of shape {list(pixels.shape)}: the frame encoder takes "
-                             f"[B, {self.cameras}, {self.size}, {self.size}, 3]")
         g, p = self.grid, self.pool
         x = pixels.reshape(b * n, s, s, 3).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
         x = F.avg_pool2d(x, s // (g * p))                                   # [m, 3, g p, g p]
