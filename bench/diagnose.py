@@ -123,6 +123,19 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             # ~0.75 (note 22): memorizing 100 layouts per task may still be easier than learning the binding
             "fuse2_demos400_pos_steps4500": ("tiny", {"demos": 400, "cond_positions": True, "steps": 4500,
                                                       "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # the instruction as the query of a cross-attention over the frame tokens, its readout added to the text
+            # tokens (`cond_query`): in bench/binding_probe.py (note 53), trained directly on the named object's
+            # place, a reader whose query is the instruction chooses the named object on new layouts in 74% of them
+            # from 400 layouts per task (58% from 100), two self-attention layers over cells and words in 62% (54%).
+            # Raw patches, fusion, 400 demos per task, 4500 steps
+            "query_patches_fuse2_demos400_steps4500": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
+                                                                "patch_grid": 4, "patch_pool": 6, "steps": 4500,
+                                                                "cond_query": True,
+                                                                "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... the same without the query: what 400 layouts per task alone do to raw patches
+            "patches_fuse2_demos400_steps4500": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
+                                                          "patch_grid": 4, "patch_pool": 6, "steps": 4500,
+                                                          "arch": {"cond_layers": 2, "cond_width": 128}}),
             # ... fuse2_demos100_pos_steps4500 for 3x the steps again, keeping an EMA of the weights (evaluated with
             # it): does the vision policy learn the choice of object at all, given the steps?
             "fuse2_demos100_pos_steps13500_ema": ("tiny", {"demos": 100, "cond_positions": True, "steps": 13500,
@@ -216,6 +229,7 @@ def frames_label(variant: str) -> str:
     change = VARIANTS[variant][1]
     label = {"learned": "learned", "patches": "raw patches"}.get(change.get("frames", ""), "frozen")
     label += ", FiLM'd by the instruction" if change.get("cond_film") else ""
+    label += ", read by the instruction's query" if change.get("cond_query") else ""
     label += f", instruction dropout {change['instruction_dropout']:g}" if change.get("instruction_dropout") else ""
     return label + (f" ({change['demos']} demos per task)" if "demos" in change else "")
 
@@ -1049,6 +1063,7 @@ def report(out: Path, args, seeds: list[int]) -> str:
                          f"{'' if '/' in variant else wall_of(run_dir(out, 'dust', 'privileged', 0, variant))} |")
         lines.append("")
     lines += heading_table(out)
+    lines += probe_choice_table()
     notes = BENCH / "diagnosis_notes.md"
     if notes.exists():
         lines += [notes.read_text().rstrip(), ""]
@@ -1115,6 +1130,39 @@ def heading_table(out: Path) -> list[str]:
                      + f" | {100 * r['named'] / r['episodes']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] | "
                      f"{np.median([e['moved_cm'] for t in r['tasks'].values() for e in t['episodes']]):.1f} |")
     return lines + [""]
+
+
+def probe_choice_table() -> list[str]:
+    """Section 12 from bench/diagnosis/binding_probe.json (bench/binding_probe.py, run by hand)."""
+    from dustdata.sim.dustbench import TASKS
+    from pipelines.evaluate import wilson
+
+    path = KEPT / "binding_probe.json"
+    if not path.exists():
+        return []
+    rows = json.loads(path.read_text())
+    lines = ["## 12. Can a reader trained on the answer choose? (`bench/binding_probe.py`)", "",
+             "Small readers of the first frame (both cameras' raw cells, each with its position and camera) and the "
+             "instruction (MiniLM's token states), trained on the training layouts' first frames with the answer "
+             "given: `named`, the named object's xy; `way<K>`, the demo's own gripper displacement after K control "
+             "steps (what the demos teach, with no label). Scored on 100 new layouts per task (seeds from 30000) by "
+             "the candidate the answer picks (nearest to the xy; for a way, as section 11 counts). Readers: `set`, "
+             "the instruction's sentence vector as the query of one cross-attention over the cells; `fuse`, two "
+             "self-attention layers over cells, words and a readout token; `film`, the cells FiLM'd by the sentence "
+             "vector, then `fuse`'s layers. Batch 128, AdamW, one seed.", "",
+             "| reader | answer | layouts per task | cells | steps | " + " | ".join(TASKS)
+             + " | choice [95%] | R^2 (x, y) | train loss | wall (s) |", "|---|---|---|---|---|" + "---|" * (len(TASKS) + 4)]
+    for key, r in rows.items():
+        n = r["test_per_task"] * len(r["per_task"])
+        lo, hi = wilson(round(r["choice"] * n), n)
+        cells = key.split("-")[3]
+        lines.append(f"| {key.split('-')[0]} | {r['target']} | {r['layouts_per_task']} | {cells} | {r['steps']} | "
+                     + " | ".join(f"{100 * r['per_task'].get(t, float('nan')):.0f}" for t in TASKS)
+                     + f" | {100 * r['choice']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] | {r['r2'][0]:.2f}, {r['r2'][1]:.2f} | "
+                     f"{r['train_loss']:.4f} | {r['wall_s']} |")
+    chance = next(iter(rows.values()))["chance"]
+    return lines + ["", f"Chance: {100 * chance:.0f}%. The expert's own way after 4 steps picks the named object in "
+                        f"98% of these layouts. Wall times on the AMD EPYC kind, a training run paused beside them.", ""]
 
 
 def which_table(out: Path, args) -> list[str]:

@@ -48,6 +48,9 @@ class DustConfig:
     # FiLM of the condition's frame tokens by the instruction (the mean of its text tokens), after the condition
     # encoder: the layout's sources (cameras + 1 for the text) when on, 0 off (encoders.CondFiLM)
     cond_film_sources: int = 0
+    # the instruction as a query over the condition's frame tokens, its readout added to the text tokens: the
+    # layout's sources when on, 0 off (encoders.CondQuery)
+    cond_query_sources: int = 0
     # positions of the condition's frame tokens: the cameras whose grid^2 frame rows lead Phi_t get a learned map of
     # their cell's 2-D sin-cos position added after the condition encoder's projection (0: none; blocks.CondEncoder)
     cond_pos_cameras: int = 0

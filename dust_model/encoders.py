@@ -217,12 +217,55 @@ class CondFiLM(nn.Module):
 
     def forward(self, raw: torch.Tensor, mask: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """raw: Phi_t [B, N_c, D_c] as built; cond: the encoder's output [B, N_c, cond_out] -> the same, FiLM'd."""
-        is_text = raw[..., -1] > 0.5
-        m = (mask & is_text)[..., None].to(raw.dtype)
-        instruction = (raw[..., self.text[0]:self.text[1]] * m).sum(1) / m.sum(1).clamp(min=1)
+        is_text, instruction = instruction_vector(raw, mask, self.text)
         gamma, beta = self.map(instruction.to(cond.dtype)).chunk(2, -1)
         frame = (mask & ~is_text)[..., None].to(cond.dtype)
         return cond + frame * (cond * gamma[:, None] + beta[:, None])
+
+
+def instruction_vector(raw: torch.Tensor, mask: torch.Tensor, text: tuple[int, int]):
+    """Phi_t as the loader built it [B, N_c, D_c] -> (which rows are text [B, N_c]: those of the last source
+    channel, the instruction vector [B, hi - lo]: the mean of its text tokens' channels [lo, hi), MiniLM's
+    sentence pooling)."""
+    is_text = raw[..., -1] > 0.5
+    m = (mask & is_text)[..., None].to(raw.dtype)
+    return is_text, (raw[..., text[0]:text[1]] * m).sum(1) / m.sum(1).clamp(min=1)
+
+
+class CondQuery(nn.Module):
+    """The instruction as the query of a cross-attention over the condition's frame tokens, after the condition
+    encoder: what the frames hold where the instruction points, added to each of its text tokens.
+
+    The head's own tokens can reach a named object only in two hops (read the instruction into its stream, then
+    look for what it names); here the instruction itself does the looking, as a Perceiver readout or BLIP-2's
+    Q-Former does with a text-conditioned query. `bench/binding_probe.py` (bench/diagnosis_notes.md, note 53): trained
+    directly on the named object's place from 400 layouts per task, one such cross-attention over the raw frame cells
+    chooses the named object on new layouts in 74% of them, two self-attention layers over cells and words together in
+    62% (chance 42%). The instruction vector is read as
+    CondFiLM reads it; the output map starts at zero (the identity), so a run starts as without it, and with
+    classifier-free guidance the readout goes when the text tokens are masked."""
+
+    def __init__(self, cfg: DustConfig):
+        super().__init__()
+        self.text = (cfg.vision_dim, cfg.cond_dim - cfg.cond_query_sources)
+        if cfg.cond_query_sources < 2 or self.text[1] <= self.text[0]:
+            raise ValueError(f"cond_query needs a frame source and text channels in the condition (cond_dim "
+                             f"{cfg.cond_dim}, vision_dim {cfg.vision_dim}, {cfg.cond_query_sources} sources)")
+        d = cfg.cond_out
+        self.query = nn.Linear(self.text[1] - self.text[0], d)
+        self.attn = nn.MultiheadAttention(d, math.gcd(d, cfg.heads), batch_first=True)
+        nn.init.zeros_(self.attn.out_proj.weight), nn.init.zeros_(self.attn.out_proj.bias)
+
+    def forward(self, raw: torch.Tensor, mask: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """raw: Phi_t [B, N_c, D_c] as built; cond: the encoder's output [B, N_c, cond_out] -> the same, each text
+        token plus the readout."""
+        is_text, instruction = instruction_vector(raw, mask, self.text)
+        frame = mask & ~is_text
+        seen = frame.any(1)                         # a sample with no frame token reads nothing
+        keys = torch.where(seen[:, None], ~frame, False)
+        q = self.query(instruction.to(cond.dtype))[:, None]
+        read = self.attn(q, cond, cond, key_padding_mask=keys, need_weights=False)[0] * seen[:, None, None]
+        return cond + (mask & is_text)[..., None].to(cond.dtype) * read
 
 
 class Encoders(nn.Module):
@@ -238,6 +281,7 @@ class Encoders(nn.Module):
             raise ValueError(f"frame_encoder must be one of {', '.join(FRAME_ENCODERS)}, got {cfg.frame_encoder!r}")
         self.frames = FRAME_ENCODERS[cfg.frame_encoder](cfg) if cfg.frame_cameras else None
         self.cond_film = CondFiLM(cfg) if cfg.cond_film_sources else None
+        self.cond_query = CondQuery(cfg) if cfg.cond_query_sources else None
         self.frame_aux = None
         if cfg.frame_cameras and cfg.frame_aux > 0:
             # robomimic's BC-MSE head on the keypoints, the instruction and the state: a direct, noise-free
@@ -285,7 +329,8 @@ class Encoders(nn.Module):
                 self._aux = ((pred - batch["action"]) ** 2 * mk).sum() / mk.sum().clamp(min=1)
             cond = torch.cat([cond[:, :rows] + learned.to(cond.dtype), cond[:, rows:]], 1)
         out = self.cond(cond, mask)
-        return out if self.cond_film is None else self.cond_film(given, mask, out)
+        out = out if self.cond_film is None else self.cond_film(given, mask, out)
+        return out if self.cond_query is None else self.cond_query(given, mask, out)
 
     def with_aux(self, total: torch.Tensor, parts: dict) -> tuple[torch.Tensor, dict]:
         """Add the frame encoder's auxiliary loss of this forward pass (if any) to a model's loss and parts."""

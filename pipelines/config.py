@@ -60,6 +60,8 @@ class TrainConfig:
     frame_shift: int = 4                           # learned, patches: random-shift augmentation in pixels (0: none)
     frame_film: bool = False                       # learned: FiLM the encoder by the instruction (RT-1, BC-Z)
     cond_film: bool = False                        # FiLM every frame token of the condition by the instruction
+    cond_query: bool = False                       # the instruction as a query over the condition's frame tokens:
+                                                   # what they hold where it points, added to its text tokens
     cond_positions: bool = False                   # give the condition's frame tokens their grid cell's position
     keyframe_weight: float = 0.0                   # weight the action loss by what the state leaves unexplained,
                                                    # to this power (pipelines/keyframes.py; 0: uniform)

@@ -128,12 +128,13 @@ class Trainer:
                                                 "keypoints": info["pixels"][1], "frame_film": cfg.frame_film,
                                                 "frame_encoder": "patches" if cfg.frames == "patches" else "keypoints",
                                                 "patch_pool": cfg.patch_pool}
-        if cfg.cond_film:
-            lay = info["layout"]
-            if lay.scene is not None or lay.vlm is not None or not lay.cameras or not lay.text_dim:
-                raise ConfigError(f"cond_film FiLMs frame tokens by the instruction: the {cfg.condition!r} condition "
-                                  f"has no frame and text tokens")
-            frames["cond_film_sources"] = len(info["cameras"]) + 1
+        for key, does in (("cond_film", "FiLMs frame tokens by the instruction"),
+                          ("cond_query", "reads the frame tokens with the instruction as query")):
+            if getattr(cfg, key):
+                lay = info["layout"]
+                if lay.scene is not None or lay.vlm is not None or not lay.cameras or not lay.text_dim:
+                    raise ConfigError(f"{key} {does}: the {cfg.condition!r} condition has no frame and text tokens")
+                frames[f"{key}_sources"] = len(info["cameras"]) + 1
         if cfg.cond_positions:
             lay = info["layout"]
             if lay.scene is not None or lay.vlm is not None or lay.pixels is not None or not lay.cameras:
@@ -260,6 +261,9 @@ class Trainer:
         # so does a FiLM of the condition by the instruction (it starts as the identity)
         fresh_film = theirs["cond_film_sources"] == 0 and mine["cond_film_sources"] > 0
         film_keys = ("cond_film_sources",) if fresh_film else ()
+        # and the instruction's query over the frames (its readout starts at zero)
+        fresh_query = theirs["cond_query_sources"] == 0 and mine["cond_query_sources"] > 0
+        film_keys += ("cond_query_sources",) if fresh_query else ()
         # and the frame tokens' positions (a video-pretrained head without them learns them in finetuning)
         fresh_pos = theirs["cond_pos_cameras"] == 0 and mine["cond_pos_cameras"] > 0
         pos_keys = ("cond_pos_cameras",) if fresh_pos else ()
@@ -275,6 +279,8 @@ class Trainer:
                 log.warning("init_from %s: it has no frame encoder; the learned one starts fresh", ckpt)
         if fresh_film:
             weights.update({k: v for k, v in self.model.state_dict().items() if k.startswith("enc.cond_film.")})
+        if fresh_query:
+            weights.update({k: v for k, v in self.model.state_dict().items() if k.startswith("enc.cond_query.")})
         if fresh_pos:
             weights.update({k: v for k, v in self.model.state_dict().items() if k.startswith("enc.cond.pos.")})
         self.model.load_state_dict(weights)

@@ -235,6 +235,8 @@ def test_a_privileged_policy_trains_acts_on_the_scene_and_evaluates(datasets, tm
     Trainer(cfg).fit()
     with pytest.raises(ConfigError, match="cond_film FiLMs frame tokens by the instruction"):   # no frames, no text
         Trainer(load(base={**cfg.to_dict(), "out": str(tmp_path / "film"), "cond_film": True}))
+    with pytest.raises(ConfigError, match="cond_query reads the frame tokens with the instruction as query"):
+        Trainer(load(base={**cfg.to_dict(), "out": str(tmp_path / "query"), "cond_query": True}))
     with pytest.raises(ConfigError, match="instruction_dropout masks the instruction's own tokens"):   # roles
         Trainer(load(base={**cfg.to_dict(), "out": str(tmp_path / "drop"), "instruction_dropout": 0.1}))
     with pytest.raises(ConfigError, match="arch.cond_whiten whitens frozen frame, text or VLM features"):   # one-hots
