@@ -132,6 +132,13 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
                                                                 "patch_grid": 4, "patch_pool": 6, "steps": 4500,
                                                                 "cond_query": True,
                                                                 "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... with each cell's token FiLM'd by the instruction before the condition encoder (`frame_film`) in
+            # place of the query: in bench/binding_probe.py the most sample-efficient reader of the three (trained on
+            # the demos' own first 4 steps for 500 steps, 64% against the query's 54% and fusion's 51%)
+            "film_patches_fuse2_demos400_steps4500": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
+                                                               "patch_grid": 4, "patch_pool": 6, "steps": 4500,
+                                                               "frame_film": True,
+                                                               "arch": {"cond_layers": 2, "cond_width": 128}}),
             # ... the same without the query: what 400 layouts per task alone do to raw patches
             "patches_fuse2_demos400_steps4500": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
                                                           "patch_grid": 4, "patch_pool": 6, "steps": 4500,
@@ -230,6 +237,7 @@ def frames_label(variant: str) -> str:
     label = {"learned": "learned", "patches": "raw patches"}.get(change.get("frames", ""), "frozen")
     label += ", FiLM'd by the instruction" if change.get("cond_film") else ""
     label += ", read by the instruction's query" if change.get("cond_query") else ""
+    label += ", cells FiLM'd by the instruction" if change.get("frame_film") and change.get("frames") == "patches" else ""
     label += f", instruction dropout {change['instruction_dropout']:g}" if change.get("instruction_dropout") else ""
     return label + (f" ({change['demos']} demos per task)" if "demos" in change else "")
 

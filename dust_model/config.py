@@ -39,7 +39,8 @@ class DustConfig:
     frame_size: int = 64           # S: frames arrive as uint8 [S, S, 3]
     keypoints: int = 16            # spatial-softmax keypoints per camera: the condition rows it writes
     frame_width: int = 32          # channels of its conv stack
-    frame_film: bool = False       # FiLM its conv blocks by the instruction (the mean of its text tokens), as RT-1
+    frame_film: bool = False       # FiLM its conv blocks (patches: its cell tokens) by the instruction (the mean of
+                                   # its text tokens), as RT-1
     frame_aux: float = 0.0         # weight of an auxiliary MSE regression of the chunk from its keypoints (0: none)
     # which encoder: "keypoints" (the conv stack and spatial softmax) or "patches" (ViT's patch embedding of the raw
     # frame: sqrt(keypoints) x sqrt(keypoints) cells, each area-averaged to patch_pool x patch_pool pixels)

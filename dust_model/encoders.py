@@ -70,7 +70,10 @@ class FrameEncoder(nn.Module):
             raise ValueError(f"frames of shape {list(pixels.shape)}: the frame encoder takes "
                              f"[B, {self.cameras}, {self.size}, {self.size}, 3]")
 
-    def project(self, feats: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
+    def project(self, feats: torch.Tensor, present: torch.Tensor | None = None,
+                instruction: torch.Tensor | None = None) -> torch.Tensor:
+        """features -> condition rows; `instruction` is for an encoder that FiLMs its tokens (the keypoint encoder
+        FiLMs its conv blocks in `features` instead)."""
         tokens = self.out(feats) + self.embed
         return tokens if present is None else tokens * present.repeat_interleave(self.keypoints, 1)[..., None]
 
@@ -161,6 +164,7 @@ class PatchEncoder(FrameEncoder):
 
     What a random frozen tower may blur (a cube's colour, a few pixels wide) reaches the head as it is in the frame:
     p = 4 on 96 x 96 frames at g = 4 keeps 6 x 6-pixel averages. uint8 [B, n_cams, S, S, 3] -> [B, n_cams g^2, D_c].
+    With `frame_film` each token is FiLM'd by a zero-initialized Linear of the instruction vector (`project`).
     """
 
     def __init__(self, cfg: DustConfig):
@@ -169,15 +173,31 @@ class PatchEncoder(FrameEncoder):
         if g * g != cfg.keypoints or p < 1 or cfg.frame_size % (g * p):
             raise ValueError(f"patches: {cfg.keypoints} rows per camera must be a square grid g x g, and the frame "
                              f"size {cfg.frame_size} a multiple of g * patch_pool ({g} x {p})")
-        if cfg.frame_film:
-            raise ValueError("frame_film FiLMs the keypoint encoder's conv blocks: the patch encoder has none")
         self.grid, self.pool, self.film = g, p, None
         self.register_buffer("cells", sincos_2d(g, POS_FEATURES), persistent=False)
         self._rows(cfg, g * g, 3 * p * p + POS_FEATURES)
+        if cfg.frame_film:   # each cell's token FiLM'd by the instruction, before the condition encoder
+            if self.text[1] <= self.text[0]:
+                raise ValueError(f"frame_film needs text channels in the condition (cond_dim {cfg.cond_dim}, "
+                                 f"vision_dim {cfg.vision_dim}, {cfg.frame_cameras} cameras)")
+            self.film = nn.Linear(self.text[1] - self.text[0], 2 * cfg.cond_dim)
+            nn.init.zeros_(self.film.weight), nn.init.zeros_(self.film.bias)
 
     def forward(self, pixels: torch.Tensor, present: torch.Tensor | None = None,
                 instruction: torch.Tensor | None = None) -> torch.Tensor:
-        return self.project(self.features(pixels, present), present)
+        return self.project(self.features(pixels, present), present, instruction)
+
+    def project(self, feats: torch.Tensor, present: torch.Tensor | None = None,
+                instruction: torch.Tensor | None = None) -> torch.Tensor:
+        """The cells' tokens; with `frame_film` each x becomes x (1 + gamma) + beta, a Linear of the instruction
+        vector [B, D_t] (zero-initialized: a run starts as without it)."""
+        if self.film is None:
+            return super().project(feats, present)
+        if instruction is None:
+            raise ValueError("frame_film: the frame encoder needs the instruction vector")
+        gamma, beta = self.film(instruction.to(feats.dtype)).chunk(2, -1)
+        tokens = (self.out(feats) + self.embed) * (1 + gamma[:, None]) + beta[:, None]
+        return tokens if present is None else tokens * present.repeat_interleave(self.keypoints, 1)[..., None]
 
     def features(self, pixels: torch.Tensor, present: torch.Tensor | None = None,
                  instruction: torch.Tensor | None = None) -> torch.Tensor:
@@ -321,7 +341,7 @@ class Encoders(nn.Module):
                 m = mask[:, rows:, None].to(cond.dtype)
                 instruction = (cond[:, rows:, lo:hi] * m).sum(1) / m.sum(1).clamp(min=1)
             feats = self.frames.features(batch["pixels"], present, instruction if self.frames.film is not None else None)
-            learned = self.frames.project(feats, present)
+            learned = self.frames.project(feats, present, instruction)
             if self.frame_aux is not None and self.training and "action" in batch:
                 x = torch.cat([feats.flatten(1), instruction, batch["state"] * batch["state_mask"]], -1)
                 pred = self.frame_aux(x).view_as(batch["action"])

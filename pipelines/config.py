@@ -58,7 +58,7 @@ class TrainConfig:
     patch_grid: int = 4                            # patches: cells per side (patch_grid^2 condition rows per camera)
     patch_pool: int = 4                            # patches: each cell area-averaged to this many pixels per side
     frame_shift: int = 4                           # learned, patches: random-shift augmentation in pixels (0: none)
-    frame_film: bool = False                       # learned: FiLM the encoder by the instruction (RT-1, BC-Z)
+    frame_film: bool = False                       # learned, patches: FiLM the encoder by the instruction (RT-1, BC-Z)
     cond_film: bool = False                        # FiLM every frame token of the condition by the instruction
     cond_query: bool = False                       # the instruction as a query over the condition's frame tokens:
                                                    # what they hold where it points, added to its text tokens

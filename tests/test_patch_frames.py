@@ -46,8 +46,42 @@ def test_each_cell_is_its_pooled_pixels_and_its_position_and_absent_frames_are_z
         PatchEncoder(preset("tiny", cond_dim=12, frame_cameras=1, frame_size=36, keypoints=16, patch_pool=4))
     with pytest.raises(ValueError, match="square grid"):
         PatchEncoder(preset("tiny", cond_dim=12, frame_cameras=1, frame_size=SIZE, keypoints=12))
-    with pytest.raises(ValueError, match="has none"):
-        PatchEncoder(preset("tiny", cond_dim=12, frame_cameras=1, frame_size=SIZE, keypoints=16, frame_film=True))
+    with pytest.raises(ValueError, match="frame_film needs text channels"):
+        PatchEncoder(preset("tiny", vision_dim=8, cond_dim=10, frame_cameras=1, frame_size=SIZE, keypoints=16,
+                            frame_film=True))
+
+
+def test_frame_film_starts_as_the_identity_then_moves_each_cell_by_the_instruction():
+    cfg = preset("tiny", vision_dim=8, cond_dim=8 + 6 + 3, frame_cameras=2, frame_size=SIZE, keypoints=16,
+                 frame_encoder="patches", patch_pool=2, frame_film=True)
+    enc = PatchEncoder(cfg)
+    assert enc.text == (8, 14) and enc.film.in_features == 6
+    pixels = torch.randint(0, 256, (2, 2, SIZE, SIZE, 3), dtype=torch.uint8)
+    words = torch.randn(2, 6)
+    feats = enc.features(pixels)
+    plain = PatchEncoder.__mro__[1].project(enc, feats)
+    torch.testing.assert_close(enc(pixels, instruction=words), plain)   # zero-initialized
+    with torch.no_grad():
+        enc.film.weight.normal_()
+    a = enc(pixels, instruction=words)
+    assert not torch.allclose(a, plain)
+    assert not torch.allclose(enc(pixels, instruction=-words), a)   # another instruction, another FiLM
+    gone = enc(pixels, present=torch.tensor([[True, False], [True, True]]), instruction=words)
+    assert not gone[0, 16:].any() and torch.allclose(gone[1], a[1])   # an absent frame stays padding
+    with pytest.raises(ValueError, match="needs the instruction vector"):
+        enc(pixels)
+    # the model hands it the instruction vector (the mean of the loader's text tokens) and learns it from the loss
+    model = build_model("dust", preset("tiny", frame_cameras=2, frame_size=SIZE, keypoints=4,
+                                       frame_encoder="patches", frame_film=True))
+    batch = model_batch(model.cfg, 3)
+    w0 = model.enc.frames.film.weight.detach().clone()
+    opt = torch.optim.Adam(model.parameters(), 1e-2)
+    for step in range(4):
+        total, _ = model.loss(batch, torch.Generator().manual_seed(step))
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+    assert not torch.equal(model.enc.frames.film.weight, w0)
 
 
 def test_every_model_trains_the_patch_embedding_from_the_action_loss():
