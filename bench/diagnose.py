@@ -139,6 +139,15 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
                                                                "patch_grid": 4, "patch_pool": 6, "steps": 4500,
                                                                "frame_film": True,
                                                                "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... query_patches_fuse2_demos400_steps4500 with each episode's first 4 steps weighted 5x in the action
+            # loss (`start_weight`): 14% of the samples, 45% of the loss. In bench/binding_probe.py (note 54) the
+            # query reader needs ~250k decision samples to choose in 68% of new layouts; the policy run sees ~20k
+            "query_patches_fuse2_demos400_steps4500_start5": ("tiny", {"demos": 400, "frames": "patches",
+                                                                       "frame_size": 96, "patch_grid": 4,
+                                                                       "patch_pool": 6, "steps": 4500,
+                                                                       "cond_query": True, "start_weight": 5.0,
+                                                                       "start_steps": 4,
+                                                                       "arch": {"cond_layers": 2, "cond_width": 128}}),
             # ... the same without the query: what 400 layouts per task alone do to raw patches
             "patches_fuse2_demos400_steps4500": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
                                                           "patch_grid": 4, "patch_pool": 6, "steps": 4500,
@@ -238,6 +247,7 @@ def frames_label(variant: str) -> str:
     label += ", FiLM'd by the instruction" if change.get("cond_film") else ""
     label += ", read by the instruction's query" if change.get("cond_query") else ""
     label += ", cells FiLM'd by the instruction" if change.get("frame_film") and change.get("frames") == "patches" else ""
+    label += f", first {change.get('start_steps', 4)} steps x{change['start_weight']:g}" if change.get("start_weight") else ""
     label += f", instruction dropout {change['instruction_dropout']:g}" if change.get("instruction_dropout") else ""
     return label + (f" ({change['demos']} demos per task)" if "demos" in change else "")
 

@@ -65,6 +65,9 @@ class TrainConfig:
     cond_positions: bool = False                   # give the condition's frame tokens their grid cell's position
     keyframe_weight: float = 0.0                   # weight the action loss by what the state leaves unexplained,
                                                    # to this power (pipelines/keyframes.py; 0: uniform)
+    start_weight: float = 0.0                      # weight the action loss of each episode's first start_steps
+    start_steps: int = 4                           # samples by this (normalized to mean 1; 0: off), where the
+                                                   # choice is made before the arm's motion shows it
     instruction_dropout: float = 0.0               # drop the instruction's tokens from this fraction of samples,
                                                    # so the policy also learns without it: what classifier-free
                                                    # guidance (`dustdata eval --guidance W`) needs
@@ -109,6 +112,8 @@ class TrainConfig:
                    f"action_frame must be 'absolute' or 'relative', got {self.action_frame!r}"),
                   (0 <= self.instruction_dropout < 1,
                    f"instruction_dropout is a fraction of the samples in [0, 1), got {self.instruction_dropout}"),
+                  (self.start_weight >= 0 and self.start_steps >= 1,
+                   f"start_weight must be >= 0 and start_steps >= 1, got {self.start_weight} and {self.start_steps}"),
                   (0 <= self.state_dropout < 1,
                    f"state_dropout is a fraction of the samples in [0, 1), got {self.state_dropout}"),
                   (self.frames in ("frozen", "learned", "patches"),

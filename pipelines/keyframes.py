@@ -88,3 +88,30 @@ def keyframe_weights(paths, power: float = 1.0, k: int = 16) -> tuple[dict[str, 
                "quantiles": dict(zip(("10", "50", "90", "99"), np.quantile(values, [0.1, 0.5, 0.9, 0.99]).round(3).tolist())),
                "mean_by_t": {str(t): round(float(np.mean(v)), 3) for t, v in sorted(by_t.items())[:20]}}
     return weights, summary
+
+
+def start_weights(paths, steps: int, weight: float) -> tuple[dict[str, float], dict]:
+    """{sample key: weight}: `weight` for a sample among its episode's first `steps` control steps, 1 after,
+    normalized to mean 1 over every sample with actions; and a summary as keyframe_weights gives. Where every
+    episode starts from about one pose, its first steps are where the choice is made (which object the
+    instruction names), before the arm's own motion says which way it goes: a few percent of the samples,
+    weighted up so the loss hears them."""
+    if weight <= 0 or steps < 1:
+        raise ValueError(f"start_weight must be > 0 and start_steps >= 1, got {weight} and {steps}")
+    rows = [(key, t) for root in paths for key, _, t, _, _ in _read(Path(root))]
+    if not rows:
+        raise ValueError("start_weight: the mixture has no samples with actions")
+    raw = np.array([weight if t < steps else 1.0 for _, t in rows])
+    w = raw / raw.mean()
+    weights: dict[str, float] = {}
+    by_t: dict[int, list[float]] = {}
+    for (key, t), wi in zip(rows, w):
+        if key in weights:
+            raise ValueError(f"start_weight: sample key {key!r} occurs in two datasets of the mixture")
+        weights[key] = float(wi)
+        by_t.setdefault(t, []).append(float(wi))
+    first = float(w[[t < steps for _, t in rows]].sum() / w.sum())
+    summary = {"start_weight": weight, "start_steps": steps, "samples": len(weights),
+               "share_of_first_steps": round(first, 4),
+               "mean_by_t": {str(t): round(float(np.mean(v)), 3) for t, v in sorted(by_t.items())[:20]}}
+    return weights, summary

@@ -185,12 +185,20 @@ class Trainer:
                                   rank=self.rank, world_size=self.world, shuffle=cfg.shuffle, resume=data_state)
         self.loss_module = LossModule(self.model)
         self.keyframes, self.keyframe_summary = None, None
-        if cfg.keyframe_weight > 0:
-            from pipelines.keyframes import keyframe_weights
+        if cfg.keyframe_weight > 0 or cfg.start_weight > 0:
+            from pipelines.keyframes import keyframe_weights, start_weights
 
             paths = [p for entry in cfg.data for p in ([entry["path"]] if isinstance(entry["path"], str) else entry["path"])]
             try:
-                self.keyframes, self.keyframe_summary = keyframe_weights(paths, cfg.keyframe_weight)
+                if cfg.keyframe_weight > 0:
+                    self.keyframes, self.keyframe_summary = keyframe_weights(paths, cfg.keyframe_weight)
+                if cfg.start_weight > 0:
+                    start, summary = start_weights(paths, cfg.start_steps, cfg.start_weight)
+                    if self.keyframes is not None:   # both: their product, normalized to mean 1 again
+                        both = {k: self.keyframes.get(k, 1.0) * w for k, w in start.items()}
+                        mean = sum(both.values()) / len(both)
+                        start = {k: w / mean for k, w in both.items()}
+                    self.keyframes, self.keyframe_summary = start, {**(self.keyframe_summary or {}), **summary}
             except ValueError as exc:
                 raise ConfigError(str(exc)) from None
         if self.world > 1:

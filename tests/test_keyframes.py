@@ -9,7 +9,7 @@ import torch
 
 from dust_model.flow import masked_mse
 from pipelines.config import ConfigError, load
-from pipelines.keyframes import _errors, keyframe_weights
+from pipelines.keyframes import _errors, keyframe_weights, start_weights
 from pipelines.train import Trainer
 from test_pipeline_data import build, members
 
@@ -73,3 +73,28 @@ def test_a_keyframe_run_feeds_each_batch_its_weights_and_records_them(data, tmp_
     with pytest.raises(ConfigError, match="occurs in two datasets"):
         Trainer(load(base={**base, "out": str(tmp_path / "twice"), "keyframe_weight": 1.0,
                            "data": [{"path": str(data)}, {"path": str(data)}]}))
+
+
+def test_start_weights_put_the_first_steps_of_every_episode_at_the_given_weight(data, tmp_path):
+    w, summary = start_weights([data], steps=2, weight=5.0)
+    assert set(w) == set(members(data)) and np.mean(list(w.values())) == pytest.approx(1.0)
+    t = {k: json.loads(m["meta.json"])["t"] for k, m in members(data).items()}
+    first = [w[k] for k in w if t[k] < 2]
+    later = [w[k] for k in w if t[k] >= 2]
+    assert first and later and np.allclose(first, 5 * later[0]) and np.allclose(later, later[0])
+    assert summary["share_of_first_steps"] == pytest.approx(sum(first) / sum(w.values()), abs=1e-4)
+    with pytest.raises(ValueError, match="start_weight must be > 0"):
+        start_weights([data], steps=0, weight=5.0)
+    # the trainer feeds them as it feeds keyframe weights; with both, their product at mean 1
+    base = {"preset": "tiny", "steps": 1, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}]}
+    s = Trainer(load(base={**base, "out": str(tmp_path / "start"), "start_weight": 5.0, "start_steps": 2}))
+    assert s.keyframes == pytest.approx(w) and s.keyframe_summary["start_steps"] == 2
+    both = Trainer(load(base={**base, "out": str(tmp_path / "both"), "start_weight": 5.0, "start_steps": 2,
+                              "keyframe_weight": 1.0}))
+    kf, _ = keyframe_weights([data], power=1.0)
+    prod = {k: kf[k] * w[k] for k in w}
+    mean = np.mean(list(prod.values()))
+    assert both.keyframes == pytest.approx({k: v / mean for k, v in prod.items()})
+    assert "power" in both.keyframe_summary and "start_weight" in both.keyframe_summary
+    with pytest.raises(ConfigError, match="start_steps >= 1"):
+        load(base={**base, "out": "x", "start_weight": 2.0, "start_steps": 0})
