@@ -106,16 +106,26 @@ def text_tokens(texts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def reader(kind: str, d_cell: int, d_text: int, n_cells: int, width: int = 128, heads: int = 4, layers: int = 2,
            size: int = 64):
+    """One of the readers (the module docstring); inputs (cells [B, n, d_cell] or, for the keypoint readers, uint8
+    frames [B, 2, S, S, 3]), the instruction's token states [B, L, d_text] and their mask -> the answer [B, 2]."""
     import torch
     from torch import nn
 
-    if kind.startswith("keypoints"):
-        return keypoint_reader(kind == "keypoints_film", d_text, width, heads, layers, size)
+    from dust_model import DustConfig
+    from dust_model.encoders import PixelEncoder
+
+    keypoints = kind.startswith("keypoints")
+    if keypoints:   # `frames = "learned"`'s encoder as the policy builds it: a conv stack and a spatial softmax,
+        # 16 keypoints per camera; keypoints_film FiLMs its conv blocks by the sentence vector (`frame_film`)
+        cfg = DustConfig(vision_dim=64, cond_dim=64 + d_text + 3, frame_cameras=2, frame_size=size,
+                         frame_film=kind == "keypoints_film")
+        n_cells = 2 * cfg.keypoints
 
     class Reader(nn.Module):
         def __init__(self):
             super().__init__()
-            self.cell = nn.Linear(d_cell, width)
+            self.enc = PixelEncoder(cfg) if keypoints else None
+            self.cell = nn.Linear(self.enc.feature_dim if keypoints else d_cell, width)
             self.slot = nn.Parameter(torch.randn(n_cells, width) * 0.02)   # learned (camera, cell) embedding
             self.text = nn.Linear(d_text, width)
             self.sent = nn.Linear(d_text, width)
@@ -132,6 +142,8 @@ def reader(kind: str, d_cell: int, d_text: int, n_cells: int, width: int = 128, 
 
         def forward(self, c, t, m):
             sent = (t * m[..., None]).sum(1) / m.sum(1, keepdim=True).clamp(min=1)
+            if keypoints:
+                c = self.enc.features(c, None, sent if cfg.frame_film else None)
             x = self.cell(c) + self.slot
             if kind == "film":
                 g, b = self.film(sent).chunk(2, -1)
@@ -144,40 +156,6 @@ def reader(kind: str, d_cell: int, d_text: int, n_cells: int, width: int = 128, 
             return self.head(self.fuse(seq, src_key_padding_mask=pad)[:, 0])
 
     return Reader()
-
-
-def keypoint_reader(film: bool, d_text: int, width: int, heads: int, layers: int, size: int):
-    """`frames = "learned"`'s encoder as the policy builds it (dust_model.encoders.PixelEncoder: a conv stack and
-    a spatial softmax, 16 keypoints per camera; with `film` its conv blocks FiLM'd by the sentence vector, RT-1's
-    conditioning), its keypoint tokens then read as `fuse` reads the cells."""
-    import torch
-    from torch import nn
-
-    from dust_model import DustConfig
-    from dust_model.encoders import PixelEncoder
-
-    cfg = DustConfig(vision_dim=64, cond_dim=64 + d_text + 3, frame_cameras=2, frame_size=size, frame_film=film)
-
-    class Keypoints(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.enc = PixelEncoder(cfg)
-            self.cell = nn.Linear(self.enc.feature_dim, width)
-            self.slot = nn.Parameter(torch.randn(2 * cfg.keypoints, width) * 0.02)
-            self.text = nn.Linear(d_text, width)
-            self.read = nn.Parameter(torch.randn(1, 1, width) * 0.02)
-            layer = nn.TransformerEncoderLayer(width, heads, 4 * width, 0.0, batch_first=True, norm_first=True)
-            self.fuse = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
-            self.head = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, 128), nn.GELU(), nn.Linear(128, 2))
-
-        def forward(self, frames, t, m):
-            sent = (t * m[..., None]).sum(1) / m.sum(1, keepdim=True).clamp(min=1)
-            x = self.cell(self.enc.features(frames, None, sent if film else None)) + self.slot
-            seq = torch.cat([self.read.expand(len(t), -1, -1), x, self.text(t)], 1)
-            pad = torch.cat([torch.zeros(len(t), 1 + x.shape[1], dtype=torch.bool), ~m], 1)
-            return self.head(self.fuse(seq, src_key_padding_mask=pad)[:, 0])
-
-    return Keypoints()
 
 
 def answer(d: dict, target: str) -> np.ndarray:

@@ -1,5 +1,6 @@
 """cond_film: the condition's frame tokens FiLM'd by the instruction (encoders.CondFiLM), end to end (the
-module, every model's gradient, the trainer's refusal without text, init_from a run without it, the Policy)."""
+module, every model's gradient, the trainer's refusal without text, init_from a run without it, the Policy; the
+run, Policy and init_from test also for cond_query)"""
 from __future__ import annotations
 
 import numpy as np
@@ -36,6 +37,25 @@ def condition(lay: ConditionLayout, text: np.ndarray, b: int, seed: int = 0):
     return torch.tensor(cond)[None].expand(b, -1, -1).contiguous(), torch.tensor(mask)[None].expand(b, -1)
 
 
+def acts_on_a_sample(policy, data) -> None:
+    """The policy acts on a sample's frames of `data`: a finite chunk of its shape."""
+    _, m = next(iter(members(data).items()))
+    images = {cam: decode_jpeg(m[f"{cam}.jpg"]) for cam in policy.cameras}
+    chunk = policy.act(images, np.zeros(8, np.float32), "pick up the cube")
+    assert chunk.shape == (policy.chunk, 8) and np.isfinite(chunk).all()
+
+
+def loss_batch(cfg, cond: torch.Tensor, mask: torch.Tensor) -> dict:
+    """A model batch around a condition: random state, chunk and future of cfg's sizes."""
+    b = len(cond)
+    return {"cond": cond, "cond_mask": mask, "state": torch.randn(b, cfg.state_dim),
+            "state_mask": torch.ones(b, cfg.state_dim, dtype=torch.bool),
+            "action": torch.randn(b, cfg.chunk, cfg.action_dim),
+            "action_mask": torch.ones(b, cfg.chunk, cfg.action_dim, dtype=torch.bool),
+            "future": torch.randn(b, cfg.vision_tokens, cfg.vision_dim), "future_mask": torch.ones(b, dtype=torch.bool),
+            "embodiment": torch.zeros(b, dtype=torch.long)}
+
+
 def test_film_starts_as_the_identity_then_moves_frame_tokens_only_by_the_instruction():
     cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_film_sources=3)
     lay = layout(cfg)
@@ -68,12 +88,7 @@ def test_every_model_learns_its_film_from_the_loss():
     cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_film_sources=3)
     lay = layout(cfg)
     cond, mask = condition(lay, np.random.default_rng(2).normal(size=(2, 10)).astype(np.float32), 3)
-    batch = {"cond": cond, "cond_mask": mask, "state": torch.randn(3, cfg.state_dim),
-             "state_mask": torch.ones(3, cfg.state_dim, dtype=torch.bool),
-             "action": torch.randn(3, cfg.chunk, cfg.action_dim),
-             "action_mask": torch.ones(3, cfg.chunk, cfg.action_dim, dtype=torch.bool),
-             "future": torch.randn(3, cfg.vision_tokens, cfg.vision_dim), "future_mask": torch.ones(3, dtype=torch.bool),
-             "embodiment": torch.zeros(3, dtype=torch.long)}
+    batch = loss_batch(cfg, cond, mask)
     for name in ("dust", "groot_dit", "flare"):
         torch.manual_seed(0)
         model = build_model(name, cfg)
@@ -87,24 +102,23 @@ def test_every_model_learns_its_film_from_the_loss():
         assert not torch.equal(model.enc.cond_film.map.weight, w0), name
 
 
-def test_a_film_run_trains_acts_and_starts_its_film_fresh_from_a_run_without_one(data, tmp_path):
+@pytest.mark.parametrize("key, zero", [("cond_film", "enc.cond_film.map.weight"),
+                                       ("cond_query", "enc.cond_query.attn.out_proj.weight")])
+def test_a_run_trains_acts_and_starts_its_instruction_module_fresh_from_a_run_without_one(data, tmp_path, key, zero):
+    """cond_film and cond_query (tests/test_cond_query.py) alike: the Policy acts; init_from a run without it loads
+    every weight that run has and starts the module at the identity; the other way round is refused."""
     base = {"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}]}
     Trainer(load(base={**base, "out": str(tmp_path / "plain")})).fit()
-    Trainer(load(base={**base, "out": str(tmp_path / "film"), "cond_film": True})).fit()
-    policy = Policy.load(tmp_path / "film")
-    assert policy.cfg.cond_film_sources == len(policy.cameras) + 1
-    key, m = next(iter(members(data).items()))
-    images = {cam: decode_jpeg(m[f"{cam}.jpg"]) for cam in policy.cameras}
-    chunk = policy.act(images, np.zeros(8, np.float32), "pick up the cube")
-    assert chunk.shape == (policy.chunk, 8) and np.isfinite(chunk).all()
-    # init_from a run without FiLM: every weight it has loads, the FiLM starts at zero (the identity)
-    t = Trainer(load(base={**base, "out": str(tmp_path / "ft"), "cond_film": True, "init_from": str(tmp_path / "plain")}))
+    Trainer(load(base={**base, "out": str(tmp_path / "with"), key: True})).fit()
+    policy = Policy.load(tmp_path / "with")
+    assert getattr(policy.cfg, f"{key}_sources") == len(policy.cameras) + 1
+    acts_on_a_sample(policy, data)
+    t = Trainer(load(base={**base, "out": str(tmp_path / "ft"), key: True, "init_from": str(tmp_path / "plain")}))
     head, got = Policy.load(tmp_path / "plain").model.state_dict(), t.model.state_dict()
     assert all(torch.equal(got[k], v) for k, v in head.items())
-    assert not got["enc.cond_film.map.weight"].any()
-    # the other way round the head differs: refused, with the key
-    with pytest.raises(Exception, match="cond_film_sources"):
-        Trainer(load(base={**base, "out": str(tmp_path / "back"), "init_from": str(tmp_path / "film")}))
+    assert not got[zero].any()
+    with pytest.raises(Exception, match=f"{key}_sources"):
+        Trainer(load(base={**base, "out": str(tmp_path / "back"), "init_from": str(tmp_path / "with")}))
 
 
 def test_with_a_learned_frame_encoder_the_text_rows_are_the_loaders_whatever_the_encoder_writes():

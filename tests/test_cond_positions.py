@@ -9,12 +9,11 @@ import torch
 
 from dust_model import build as build_model, preset
 from dust_model.blocks import CondEncoder
-from dustdata.samples import decode_jpeg
 from pipelines.config import ConfigError, load
 from pipelines.policy import Policy
 from pipelines.train import Trainer
-from test_cond_film import condition, layout
-from test_pipeline_data import build, members
+from test_cond_film import acts_on_a_sample, condition, layout
+from test_pipeline_data import build
 
 
 @pytest.fixture(scope="module")
@@ -68,10 +67,7 @@ def test_a_positions_run_trains_acts_and_starts_them_fresh_from_a_run_without(da
     Trainer(load(base={**base, "out": str(tmp_path / "pos"), "cond_positions": True})).fit()
     policy = Policy.load(tmp_path / "pos")
     assert policy.cfg.cond_pos_cameras == len(policy.cameras) and policy.model.enc.cond.pos_rows > 0
-    key, m = next(iter(members(data).items()))
-    images = {cam: decode_jpeg(m[f"{cam}.jpg"]) for cam in policy.cameras}
-    chunk = policy.act(images, np.zeros(8, np.float32), "pick up the cube")
-    assert chunk.shape == (policy.chunk, 8) and np.isfinite(chunk).all()
+    acts_on_a_sample(policy, data)
     # init_from a run without positions: every weight it has loads; the positions' map starts fresh
     t = Trainer(load(base={**base, "out": str(tmp_path / "ft"), "cond_positions": True,
                            "init_from": str(tmp_path / "plain")}))

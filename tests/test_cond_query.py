@@ -1,6 +1,6 @@
 """cond_query: the instruction as the query of a cross-attention over the condition's frame tokens
-(encoders.CondQuery), end to end (the module, every model's gradient, the trainer's refusal without text,
-init_from a run without it, the Policy)."""
+(encoders.CondQuery): the module and every model's gradient (a run, the Policy and init_from: tests/test_cond_film.py;
+the trainer's refusal without text: tests/test_privileged.py)."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,17 +9,7 @@ import torch
 
 from dust_model import build as build_model, preset
 from dust_model.encoders import CondQuery
-from dustdata.samples import decode_jpeg
-from pipelines.config import load
-from pipelines.policy import Policy
-from pipelines.train import Trainer
-from test_cond_film import condition, layout
-from test_pipeline_data import build, members
-
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    return build(tmp_path_factory.mktemp("query") / "franka", episodes=2, frames=12)
+from test_cond_film import condition, layout, loss_batch
 
 
 def tiny(**kw):
@@ -68,12 +58,7 @@ def test_every_model_learns_its_query_from_the_loss():
     cfg = tiny()
     lay = layout(cfg)
     cond, mask = condition(lay, np.random.default_rng(2).normal(size=(2, 10)).astype(np.float32), 3)
-    batch = {"cond": cond, "cond_mask": mask, "state": torch.randn(3, cfg.state_dim),
-             "state_mask": torch.ones(3, cfg.state_dim, dtype=torch.bool),
-             "action": torch.randn(3, cfg.chunk, cfg.action_dim),
-             "action_mask": torch.ones(3, cfg.chunk, cfg.action_dim, dtype=torch.bool),
-             "future": torch.randn(3, cfg.vision_tokens, cfg.vision_dim), "future_mask": torch.ones(3, dtype=torch.bool),
-             "embodiment": torch.zeros(3, dtype=torch.long)}
+    batch = loss_batch(cfg, cond, mask)
     for name in ("dust", "groot_dit", "flare"):
         torch.manual_seed(0)
         model = build_model(name, cfg)
@@ -86,24 +71,4 @@ def test_every_model_learns_its_query_from_the_loss():
             opt.step()
         assert model.enc.cond_query.attn.out_proj.weight.any(), name
         assert not torch.equal(model.enc.cond_query.query.weight, q0), name
-
-
-def test_a_query_run_trains_acts_and_starts_its_query_fresh_from_a_run_without_one(data, tmp_path):
-    base = {"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}]}
-    Trainer(load(base={**base, "out": str(tmp_path / "plain")})).fit()
-    Trainer(load(base={**base, "out": str(tmp_path / "query"), "cond_query": True})).fit()
-    policy = Policy.load(tmp_path / "query")
-    assert policy.cfg.cond_query_sources == len(policy.cameras) + 1
-    key, m = next(iter(members(data).items()))
-    images = {cam: decode_jpeg(m[f"{cam}.jpg"]) for cam in policy.cameras}
-    chunk = policy.act(images, np.zeros(8, np.float32), "pick up the cube")
-    assert chunk.shape == (policy.chunk, 8) and np.isfinite(chunk).all()
-    # init_from a run without it: every weight it has loads, the readout starts at zero
-    t = Trainer(load(base={**base, "out": str(tmp_path / "ft"), "cond_query": True,
-                           "init_from": str(tmp_path / "plain")}))
-    head, got = Policy.load(tmp_path / "plain").model.state_dict(), t.model.state_dict()
-    assert all(torch.equal(got[k], v) for k, v in head.items())
-    assert not got["enc.cond_query.attn.out_proj.weight"].any()
-    with pytest.raises(Exception, match="cond_query_sources"):
-        Trainer(load(base={**base, "out": str(tmp_path / "back"), "init_from": str(tmp_path / "query")}))
 
