@@ -134,7 +134,7 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
                                                                 "arch": {"cond_layers": 2, "cond_width": 128}}),
             # ... with each cell's token FiLM'd by the instruction before the condition encoder (`frame_film`) in
             # place of the query: in bench/binding_probe.py the most sample-efficient reader of the three (trained on
-            # the demos' own first 4 steps for 500 steps, 64% against the query's 54% and fusion's 51%)
+            # the demos' own first 4 steps for 500 steps, 64% against the query's 54% and fusion's 50%)
             "film_patches_fuse2_demos400_steps4500": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
                                                                "patch_grid": 4, "patch_pool": 6, "steps": 4500,
                                                                "frame_film": True,
