@@ -84,21 +84,31 @@ def test_film_starts_as_the_identity_then_moves_frame_tokens_only_by_the_instruc
         CondFiLM(preset("tiny", vision_dim=8, cond_dim=8 + 3, cond_film_sources=3))
 
 
-def test_every_model_learns_its_film_from_the_loss():
-    cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_film_sources=3)
+def each_model_trained(cfg, steps: int, weight) -> dict:
+    """dust, groot_dit and flare on one random batch of cfg's condition, `steps` Adam steps each ->
+    {name: (weight(model) before, the model after)}."""
     lay = layout(cfg)
     cond, mask = condition(lay, np.random.default_rng(2).normal(size=(2, 10)).astype(np.float32), 3)
     batch = loss_batch(cfg, cond, mask)
+    got = {}
     for name in ("dust", "groot_dit", "flare"):
         torch.manual_seed(0)
         model = build_model(name, cfg)
-        w0 = model.enc.cond_film.map.weight.detach().clone()
+        before = weight(model).detach().clone()
         opt = torch.optim.Adam(model.parameters(), 1e-2)
-        for step in range(3):   # AdaLN-Zero gates start closed: the condition's gradient flows from step 2 on
+        for step in range(steps):
             loss = model.loss(batch, torch.Generator().manual_seed(step))[0]
             opt.zero_grad()
             loss.backward()
             opt.step()
+        got[name] = (before, model)
+    return got
+
+
+def test_every_model_learns_its_film_from_the_loss():
+    cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_film_sources=3)
+    # AdaLN-Zero gates start closed: the condition's gradient flows from step 2 on
+    for name, (w0, model) in each_model_trained(cfg, 3, lambda m: m.enc.cond_film.map.weight).items():
         assert not torch.equal(model.enc.cond_film.map.weight, w0), name
 
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from dust_model import build as build_model, preset
+from dust_model import preset
 from dust_model.encoders import CondQuery
-from test_cond_film import condition, layout, loss_batch
+from test_cond_film import condition, each_model_trained, layout
 
 
 def tiny(**kw):
@@ -55,20 +55,7 @@ def test_the_readout_starts_at_zero_then_reads_the_frames_where_the_instruction_
 
 
 def test_every_model_learns_its_query_from_the_loss():
-    cfg = tiny()
-    lay = layout(cfg)
-    cond, mask = condition(lay, np.random.default_rng(2).normal(size=(2, 10)).astype(np.float32), 3)
-    batch = loss_batch(cfg, cond, mask)
-    for name in ("dust", "groot_dit", "flare"):
-        torch.manual_seed(0)
-        model = build_model(name, cfg)
-        q0 = model.enc.cond_query.query.weight.detach().clone()
-        opt = torch.optim.Adam(model.parameters(), 1e-2)
-        for step in range(4):   # gates and the output map start closed: the query's gradient flows a step later
-            loss = model.loss(batch, torch.Generator().manual_seed(step))[0]
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+    # gates and the output map start closed: the query's gradient flows a step later
+    for name, (q0, model) in each_model_trained(tiny(), 4, lambda m: m.enc.cond_query.query.weight).items():
         assert model.enc.cond_query.attn.out_proj.weight.any(), name
         assert not torch.equal(model.enc.cond_query.query.weight, q0), name
-
