@@ -261,8 +261,8 @@ class CondQuery(nn.Module):
     Q-Former does with a text-conditioned query. `bench/binding_probe.py` (bench/diagnosis_notes.md, note 53): trained
     directly on the named object's place from 400 layouts per task, one such cross-attention over the raw frame cells
     chooses the named object on new layouts in 74% of them, two self-attention layers over cells and words together in
-    62% (chance 42%). The instruction vector is read as
-    CondFiLM reads it; the output map starts at zero (the identity), so a run starts as without it, and with
+    62% (chance 42%); in the policy it did not move the choice off chance (note 55). The instruction vector is read
+    as CondFiLM reads it; the output map starts at zero (the identity), so a run starts as without it, and with
     classifier-free guidance the readout goes when the text tokens are masked."""
 
     def __init__(self, cfg: DustConfig):

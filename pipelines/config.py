@@ -66,8 +66,9 @@ class TrainConfig:
     keyframe_weight: float = 0.0                   # weight the action loss by what the state leaves unexplained,
                                                    # to this power (pipelines/keyframes.py; 0: uniform)
     start_weight: float = 0.0                      # weight the action loss of each episode's first start_steps
-    start_steps: int = 4                           # samples by this (normalized to mean 1; 0: off), where the
-                                                   # choice is made before the arm's motion shows it
+                                                   # samples by this, normalized to mean 1 (0: uniform): where the
+                                                   # choice is made, before the arm's motion shows it
+    start_steps: int = 4
     instruction_dropout: float = 0.0               # drop the instruction's tokens from this fraction of samples,
                                                    # so the policy also learns without it: what classifier-free
                                                    # guidance (`dustdata eval --guidance W`) needs
