@@ -148,6 +148,17 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
                                                                        "cond_query": True, "start_weight": 5.0,
                                                                        "start_steps": 4,
                                                                        "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... film_patches_fuse2_demos400_steps4500 with each episode's first 4 steps drawn again by a second
+            # mixture entry of the same datasets (`starts = 4`, weight 1: half of every batch, so ~57% of the samples
+            # are first steps, ~82k decision samples in 4500 steps against ~20k). A weight made the ~20k louder
+            # (query_..._start5, note 57); this gives more of them. In bench/binding_probe.py the FiLM'd reader
+            # chose in 64% of new layouts after 500 steps of 128 (64k decision samples)
+            "film_patches_fuse2_demos400_steps4500_starts4": ("tiny", {"demos": 400, "frames": "patches",
+                                                                       "frame_size": 96, "patch_grid": 4,
+                                                                       "patch_pool": 6, "steps": 4500,
+                                                                       "frame_film": True,
+                                                                       "starts": {"steps": 4, "weight": 1.0},
+                                                                       "arch": {"cond_layers": 2, "cond_width": 128}}),
             # ... the same without the query: what 400 layouts per task alone do to raw patches
             "patches_fuse2_demos400_steps4500": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
                                                           "patch_grid": 4, "patch_pool": 6, "steps": 4500,
@@ -249,6 +260,8 @@ def frames_label(variant: str) -> str:
     label += ", cells FiLM'd by the instruction" if change.get("frame_film") and change.get("frames") == "patches" else ""
     label += f", first {change.get('start_steps', 4)} steps x{change['start_weight']:g}" if change.get("start_weight") else ""
     label += f", instruction dropout {change['instruction_dropout']:g}" if change.get("instruction_dropout") else ""
+    label += (f", first {change['starts']['steps']} steps drawn again (weight {change['starts']['weight']:g})"
+              if change.get("starts") else "")
     return label + (f" ({change['demos']} demos per task)" if "demos" in change else "")
 
 
@@ -416,11 +429,14 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
                 if condition == "privileged":
                     more = privileged(more, out / "data" / f"{name}-{tag if bind else 'priv'}", binding=bind)
                 path.append(str(more))
+        starts = change.pop("starts", None)   # a second entry of the same datasets drawing each episode's first steps
         if change.get("action_frame") == "relative":   # datasets prepared before stats.json had the relative frame
             for root in path:
                 ensure_relative_stats(Path(root))
         cfg = load(base={**base, "out": str(run), "model": model, "init_from": "", "steps": steps, "seed": seed,
-                         "data": [{"path": path}], "log_every": 100,
+                         "data": [{"path": path}] + ([{"path": path, "starts": starts["steps"],
+                                                       "weight": starts["weight"]}] if starts else []),
+                         "log_every": 100,
                          "condition": "privileged" if condition == "privileged" else "embedded", **change})
         print(f"\n== train {run.name}: {cfg.steps} steps", flush=True)
         t0 = time.time()

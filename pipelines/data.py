@@ -76,7 +76,7 @@ VLM_CONDITIONS = ("vlm", "vlm_live")
 SCENE_MEMBER = "privileged.npy"
 COND_MEMBER = "cond.npy"
 DEFAULT_SHUFFLE = 1000
-ENTRY_KEYS = {"path", "weight", "shards"}
+ENTRY_KEYS = {"path", "weight", "shards", "starts"}
 # What makes two datasets' embeddings one space: the tower's weights and output, and the text model's.
 VISION_KEYS = ("name", "weights_sha256", "dim", "pooling", "tokens", "input_size")
 
@@ -104,6 +104,7 @@ class _Dataset:
     privileged: dict | None = None   # the manifest's scene-state description, if annotated
     condition: dict | None = None    # the manifest's precomputed VLM condition, if any
     all_cameras: list[str] = field(default_factory=list)   # every camera of the dataset (its JPEGs)
+    episodes: list[int] = field(default_factory=list)      # episodes of each shard (the manifest's)
 
     @property
     def instructions(self) -> tuple[str, str]:
@@ -116,6 +117,14 @@ class _Dataset:
 class _Source:
     datasets: list[_Dataset]
     weight: float
+    starts: int = 0   # > 0: only each episode's first `starts` samples (t < starts) are drawn
+
+    def shard_sizes(self) -> list[tuple[_Dataset, int, int]]:
+        """(dataset, shard, samples this source draws from it), from the manifests alone: with `starts`, each
+        episode's first `starts` samples (an episode shorter than that gives fewer; a block's positions then wrap
+        over the rows it has, as over a corrupt shard's)."""
+        return [(d, i, d.episodes[i] * self.starts if self.starts else n)
+                for d in self.datasets for i, n in enumerate(d.samples)]
 
 
 @dataclass
@@ -140,10 +149,14 @@ class MixtureSpec:
                     vlm: str | None = None, vlm_layer: int | None = None, trust_remote_code: bool = False,
                     action_frame: str = "absolute", pixels: tuple[int, int] | None = None,
                     shift: int = 0) -> "MixtureSpec":
-        """entries: [{"path": dir or [dirs], "weight": w (default 1), "shards": [urls] (optional)}, ...].
+        """entries: [{"path": dir or [dirs], "weight": w (default 1), "shards": [urls] (optional),
+        "starts": n (optional)}, ...].
 
         An entry's datasets share its weight (their shards are pooled). `shards` replaces one dataset's
         shard files by URLs webdataset opens (`pipe:...`, `file:...`), one per manifest shard, in order.
+        `starts = n` draws only each episode's first n samples (t < n): listed beside the same datasets' whole
+        entry, it oversamples the steps where a policy makes its choice (which object the instruction names)
+        with more samples rather than a louder loss (`start_weight`).
         cameras: which cameras' tokens enter the condition (default: every camera with tokens).
         condition: "embedded" reads `.emb.npy`; "live" runs the tower `vision` (a load_vision spec) on
         the JPEGs in the loader; "privileged" reads each sample's ground-truth scene tokens
@@ -219,7 +232,7 @@ class MixtureSpec:
 
     @property
     def samples(self) -> int:
-        return sum(sum(d.samples) for s in self.sources for d in s.datasets)
+        return sum(n for s in self.sources for _, _, n in s.shard_sizes())
 
     def info(self) -> dict:
         """What the trainer builds the model and the inference Policy from."""
@@ -237,7 +250,9 @@ class MixtureSpec:
     @property
     def fingerprint(self) -> str:
         """Identifies the stream's inputs: shard contents, weights, k, layout, condition and embedder."""
-        desc = {"sources": [[[d.sha256 for d in s.datasets], s.weight] for s in self.sources], "k": self.k,
+        # a source drawing episode starts only has a third element (the fingerprints of other mixtures stay)
+        desc = {"sources": [[[d.sha256 for d in s.datasets], s.weight, *([s.starts] if s.starts else [])]
+                            for s in self.sources], "k": self.k,
                 "dims": [self.state_dim, self.action_dim], "layout": self.layout.to_dict(), "condition": self.condition,
                 "embedder": _embedder_key(self.embedder)}
         if any(self.normalizer.relative(n) for n in self.normalizer.embodiments
@@ -261,7 +276,15 @@ def _source(i: int, entry: dict, condition: str) -> _Source:
         raise LoaderError(f"mixture entry {i} ({paths[0]}): weight must be a positive number, got {weight}")
     if entry.get("shards") is not None and len(paths) != 1:
         raise LoaderError(f"mixture entry {i}: 'shards' lists one dataset's shard URLs; give one path")
-    return _Source([_open(Path(p), entry.get("shards"), condition) for p in paths], weight)
+    starts = entry.get("starts", 0)
+    if isinstance(starts, bool) or not isinstance(starts, int) or starts < 0:
+        raise LoaderError(f"mixture entry {i} ({paths[0]}): starts must be a whole number of control steps >= 0 "
+                          f"(0: every sample), got {starts!r}")
+    source = _Source([_open(Path(p), entry.get("shards"), condition) for p in paths], weight, starts)
+    if starts and not sum(n for _, _, n in source.shard_sizes()):
+        raise LoaderError(f"mixture entry {i} ({paths[0]}): starts={starts} draws episode starts, and its manifests "
+                          f"list no episodes")
+    return source
 
 
 def _open(root: Path, shards: list[str] | None, condition: str) -> _Dataset:
@@ -291,7 +314,8 @@ def _open(root: Path, shards: list[str] | None, condition: str) -> _Dataset:
                     samples=[s["samples"] for s in m["shards"]], sha256=[s["sha256"] for s in m["shards"]],
                     k=m["k"], cameras=cameras, target=target, embodiments=m["embodiments"], embedder=m["embedder"],
                     stats=str(root / m["stats"]["path"]) if m["stats"] else None, privileged=m.get("privileged"),
-                    condition=m.get("condition"), all_cameras=list(ds.cameras))
+                    condition=m.get("condition"), all_cameras=list(ds.cameras),
+                    episodes=[int(s.get("episodes", 0)) for s in m["shards"]])
 
 
 def _one_k(datasets: list[_Dataset], k: int | None) -> int:
@@ -439,6 +463,7 @@ class _Part:
     scene: np.ndarray | None = None  # [n, N_c, D_c] privileged scene tokens (condition "privileged")
     cond: list | None = None         # n x float16 [n_i, D_c] VLM token states, real tokens only (vlm, vlm_live)
     pixels: dict | None = None       # layout camera -> uint8 [n, S, S, 3] (a learned frame encoder)
+    t: np.ndarray | None = None      # [n] control step of each sample in its episode
 
 
 def _member(raw: dict, name: str, fn=None):
@@ -553,7 +578,8 @@ class _Reader:
             scene = _float32(scene)
         return _Part(keys=[r["__key__"] for r in raws], frames={} if pixels else {c: frames[c] for c in cams},
                      target=frames[d.target], future=future, text=text, text_mask=text_mask, text_row=text_row,
-                     scene=scene, cond=cond, pixels=images, **self._robot(d, raws, metas))
+                     scene=scene, cond=cond, pixels=images, t=np.array([m["t"] for m in metas], np.int64),
+                     **self._robot(d, raws, metas))
 
     def _vlm_cond(self, raws: list[dict]) -> list[np.ndarray]:
         """Each sample's VLM token states, float16 [n_i, D]: read (vlm) or run on its frames (vlm_live)."""
@@ -672,7 +698,7 @@ class _SourceStream:
     def __init__(self, stream: "MixtureStream", reader: _Reader, index: int, slot: int, slots: int, start: int):
         self.stream, self.reader, self.index, self.slot, self.slots = stream, reader, index, slot, slots
         src = stream.spec.sources[index]
-        self.shards = [(d, i, n) for d in src.datasets for i, n in enumerate(d.samples)]
+        self.shards, self.starts = src.shard_sizes(), src.starts
         total = sum(n for _, _, n in self.shards)
         # A small source's block is this reader's share of a pass, not several passes of the same shards.
         self.target = max(1, min(stream.shuffle, -(-total // slots)))
@@ -712,11 +738,13 @@ class _SourceStream:
             if tried >= len(self.shards):
                 raise LoaderError(f"mixture entry {self.index} ({self.shards[0][0].root}): no shard could be read")
             shards, q, _ = self._plan(q)  # a block that reads nothing takes the next block's shards
-        sizes = np.array([len(p.keys) for p in parts])
+        # the rows this source draws from each part: all, or with `starts` each episode's first ones
+        rows = [np.flatnonzero(p.t < self.starts) if self.starts else np.arange(len(p.keys)) for p in parts]
+        sizes = np.array([len(r) for r in rows])
         perm = np.random.default_rng([self.stream.seed, 2, self.index, self.slot, self.block]).permutation(size)
         g = perm % sizes.sum()
         part = np.searchsorted(np.cumsum(sizes), g, side="right")
-        return _Block(parts, part, g - np.r_[0, np.cumsum(sizes)][part])
+        return _Block(parts, part, np.concatenate(rows)[g])   # g indexes the parts' rows laid end to end
 
     def take(self, n: int) -> list[tuple[_Part, np.ndarray, np.ndarray]]:
         """The next n samples as (part, its rows, their places among the n)."""

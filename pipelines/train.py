@@ -188,7 +188,9 @@ class Trainer:
         if cfg.keyframe_weight > 0 or cfg.start_weight > 0:
             from pipelines.keyframes import keyframe_weights, start_weights
 
-            paths = [p for entry in cfg.data for p in ([entry["path"]] if isinstance(entry["path"], str) else entry["path"])]
+            # each dataset once, though a `starts` entry lists it beside its whole entry
+            paths = list(dict.fromkeys(p for entry in cfg.data
+                                       for p in ([entry["path"]] if isinstance(entry["path"], str) else entry["path"])))
             try:
                 if cfg.keyframe_weight > 0:
                     self.keyframes, self.keyframe_summary = keyframe_weights(paths, cfg.keyframe_weight)

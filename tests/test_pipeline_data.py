@@ -270,6 +270,36 @@ def test_mixture_weights_are_respected(data):
     assert share == pytest.approx(0.75, abs=0.05)
 
 
+def test_a_starts_entry_draws_each_episodes_first_steps_with_their_own_pairs(data):
+    whole = MixtureSpec.from_config([{"path": str(data.six)}], vision_grid=4)
+    starts = MixtureSpec.from_config([{"path": str(data.six), "starts": 3}], vision_grid=4)
+    assert starts.samples == 6 * 3 and whole.samples == 60
+    assert starts.fingerprint != whole.fingerprint
+    got = take(starts, 6, batch_size=9)
+    keys = [k for b in got for k in b["keys"]]
+    assert {int(k.rsplit("_", 1)[1]) for k in keys} == {0, 1, 2}
+    assert len(set(keys)) == 18 and Counter(keys).most_common(1)[0][1] == 3   # 54 draws: 3 passes of 18
+    # each drawn sample is the sample the whole stream gives under its key (its state, frames and future)
+    by_key = {}
+    for b in take(whole, 12, batch_size=10):
+        for i, k in enumerate(b["keys"]):
+            by_key[k] = {n: v[i] for n, v in b.items() if torch.is_tensor(v)}
+    for b in got:
+        for i, k in enumerate(b["keys"]):
+            assert all(torch.equal(v[i], by_key[k][n]) for n, v in b.items() if torch.is_tensor(v))
+    # beside the whole entry: a fifth of the draws come from it, so the first 3 steps make 0.8 * 0.3 + 0.2
+    both = MixtureSpec.from_config([{"path": str(data.six), "weight": 4.0}, {"path": str(data.six), "starts": 3}],
+                                   vision_grid=4)
+    ts = [int(k.rsplit("_", 1)[1]) for b in take(both, 40, batch_size=16) for k in b["keys"]]
+    assert np.mean(np.array(ts) < 3) == pytest.approx(0.44, abs=0.06)
+    args = dict(batch_size=7, seed=3, shuffle=4)   # blocks of two shards' starts
+    fresh = take(both, 12, **args)
+    assert same(fresh[9:], take(both, 3, **args, start_batch=9))
+    for bad in (-1, 1.5, True):
+        with pytest.raises(LoaderError, match="starts must be a whole number"):
+            MixtureSpec.from_config([{"path": str(data.six), "starts": bad}])
+
+
 def test_ranks_read_disjoint_shards_within_a_pass(data, monkeypatch):
     spec = MixtureSpec.from_config([{"path": str(data.six)}], vision_grid=4)
     shard_of = {r["uid"]: r["shard"] for r in read_episodes(data.six)}
