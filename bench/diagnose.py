@@ -37,6 +37,8 @@ training budget (preset `small`, batch 32, lr 3e-4, --steps) and the same evalua
   first     eval only: the expert and each --variants run (vision, or a binding variant's privileged run) for the
             first 8 control steps of 30 episodes per task:
             which candidate the gripper sets off toward (`which_object.py --first`), the choice alone.
+  choice    train each --variants run (vision), then only `first`: for a run trained on episode starts alone
+            (a `starts` variant with "only"), which cannot finish a task but can choose.
 
 Resumable: every finished piece (a run, an evaluation, a probe table) is kept under OUT and skipped;
 its small result files are copied into bench/diagnosis/ (committed), from which `--report-only` rewrites
@@ -60,7 +62,7 @@ sys.path.insert(0, str(REPO / "bench"))
 from pipelines.demo import CONFIGS, FULL, ROBOT, Source, prepare  # noqa: E402
 
 STAGES = ("harness", "ceiling", "probes", "openloop")   # and "horizon", "changes" (--variants), "budget", "replan",
-                                                        # "precision", "binding", "which"
+                                                        # "precision", "binding", "which", "first", "choice"
 MODELS = ("dust", "groot_dit")
 CONDITIONS = ("vision", "privileged")
 GRIDS = (4, 8)
@@ -159,6 +161,13 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
                                                                        "frame_film": True,
                                                                        "starts": {"steps": 4, "weight": 1.0},
                                                                        "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... trained on each episode's first 8 steps only (every sample a decision sample: ~96k in 3000 steps),
+            # measured by its choice alone (stage `choice`): can this policy learn the choice at all, given the samples?
+            "film_patches_fuse2_demos400_starts8_only": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
+                                                                  "patch_grid": 4, "patch_pool": 6, "steps": 3000,
+                                                                  "frame_film": True,
+                                                                  "starts": {"steps": 8, "weight": 1.0, "only": True},
+                                                                  "arch": {"cond_layers": 2, "cond_width": 128}}),
             # ... the same without the query: what 400 layouts per task alone do to raw patches
             "patches_fuse2_demos400_steps4500": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
                                                           "patch_grid": 4, "patch_pool": 6, "steps": 4500,
@@ -241,11 +250,16 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
                                                                 "arch": {"cond_layers": 2, "cond_width": 128}}),
             "binding_text_fuse2_demos100_white": ("tiny", {"scene": "binding_text", "demos": 100,
                                                            "arch": {"cond_layers": 2, "cond_width": 128,
-                                                                    "cond_whiten": True}})}
+                                                                    "cond_whiten": True}}),
+            # the roles ceiling (no binding to learn) with the data, steps and fusion of the 400-demo vision runs:
+            # the privileged ceiling of the same head that the issue's 0.8x target compares those runs with, and
+            # what 16x the demos and 3x the steps do to execution (grasp precision: pick-and-place)
+            "roles_fuse2_demos400_steps4500": ("tiny", {"demos": 400, "steps": 4500,
+                                                        "arch": {"cond_layers": 2, "cond_width": 128}})}
 BINDING_VARIANTS = ("binding", "binding_keyframe", "binding_fuse2", "binding_demos100",   # stage `binding`, in order
                     "binding_fuse2_demos100", "binding_fuse2_cfg", "binding_text_fuse2_demos100",
                     "binding_text_fuse2_demos100_white", "binding_words_fuse2_demos100",
-                    "binding_words_fuse2_demos100_steps4500")
+                    "binding_words_fuse2_demos100_steps4500", "roles_fuse2_demos400_steps4500")
 GUIDANCE = (2.0, 4.0)   # classifier-free guidance weights a run trained with instruction_dropout is also evaluated at
 BUDGET_VARIANTS = ("budget", "budget_learned", "budget_demos100", "budget_learned100", "budget_film100",
                    "budget_keyframe100", "budget_binding", "budget_binding_fuse2", "budget_cfg100")
@@ -260,8 +274,10 @@ def frames_label(variant: str) -> str:
     label += ", cells FiLM'd by the instruction" if change.get("frame_film") and change.get("frames") == "patches" else ""
     label += f", first {change.get('start_steps', 4)} steps x{change['start_weight']:g}" if change.get("start_weight") else ""
     label += f", instruction dropout {change['instruction_dropout']:g}" if change.get("instruction_dropout") else ""
-    label += (f", first {change['starts']['steps']} steps drawn again (weight {change['starts']['weight']:g})"
-              if change.get("starts") else "")
+    if change.get("starts"):
+        st = change["starts"]
+        label += (f", only the first {st['steps']} steps" if st.get("only") else
+                  f", first {st['steps']} steps drawn again (weight {st['weight']:g})")
     return label + (f" ({change['demos']} demos per task)" if "demos" in change else "")
 
 
@@ -434,8 +450,9 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
             for root in path:
                 ensure_relative_stats(Path(root))
         cfg = load(base={**base, "out": str(run), "model": model, "init_from": "", "steps": steps, "seed": seed,
-                         "data": [{"path": path}] + ([{"path": path, "starts": starts["steps"],
-                                                       "weight": starts["weight"]}] if starts else []),
+                         "data": ([] if (starts or {}).get("only") else [{"path": path}])
+                                 + ([{"path": path, "starts": starts["steps"], "weight": starts["weight"]}]
+                                    if starts else []),
                          "log_every": 100,
                          "condition": "privileged" if condition == "privileged" else "embedded", **change})
         print(f"\n== train {run.name}: {cfg.steps} steps", flush=True)
@@ -1078,7 +1095,9 @@ def report(out: Path, args, seeds: list[int]) -> str:
              ("... with those tokens whitened (`arch.cond_whiten`)", "binding_text_fuse2_demos100_white"),
              ("binding_fuse2_demos100, the instruction as its words' one-hots (`--binding-words`)",
               "binding_words_fuse2_demos100"),
-             ("... the same for 4500 steps", "binding_words_fuse2_demos100_steps4500"))
+             ("... the same for 4500 steps", "binding_words_fuse2_demos100_steps4500"),
+             ("roles, 2 self-attention layers, 400 demos per task, 4500 steps (the 400-demo vision runs' ceiling)",
+              "roles_fuse2_demos400_steps4500"))
             if (res := out / "eval" / run_dir(out, "dust", "privileged", 0, variant.split("/")[0]).name
                 / variant.partition("/")[2] / "results.json").exists()]
     if len(ceil) > 1:
@@ -1310,6 +1329,11 @@ def main() -> int:
                 run = train(args.out, d, "dust", "vision", 0, VARIANTS[variant][1].get("steps", args.steps), variant)
                 closed_loop(args.out, run, args.episodes)
                 open_loop(args.out, run, tower_data(args.out, d, VARIANTS[variant][0])["robot_heldout"])
+                report(args.out, args, seeds)
+        if "choice" in stages:   # train, then the choice alone: for runs that learn the first steps only
+            for variant in [v for v in args.variants.split(",") if v]:
+                run = train(args.out, d, "dust", "vision", 0, VARIANTS[variant][1].get("steps", args.steps), variant)
+                which_stage(args.out, run, FIRST_EPISODES, first=FIRST)
                 report(args.out, args, seeds)
         if "budget" in stages:   # privileged first: its ceiling says what the vision run can reach
             for variant in args.budget_variants.split(","):

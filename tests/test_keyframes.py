@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -70,9 +71,16 @@ def test_a_keyframe_run_feeds_each_batch_its_weights_and_records_them(data, tmp_
     assert run["config"]["keyframe_weight"] == 1.0 and run["keyframes"]["samples"] == len(members(data))
     plain = Trainer(load(base={**base, "out": str(tmp_path / "plain")}))
     assert plain.keyframes is None and "weight" not in plain._batch(iter(plain.loader))[0]
+    # a dataset listed twice (a `starts` entry beside its whole entry) is weighted once; a copy of it is refused
+    starts = Trainer(load(base={**base, "out": str(tmp_path / "starts"), "keyframe_weight": 1.0,
+                                "data": [{"path": str(data)}, {"path": str(data), "starts": 2}]}))
+    assert starts.keyframes == pytest.approx(t.keyframes)
+    batch, _ = starts._batch(iter(starts.loader))
+    np.testing.assert_allclose(batch["weight"].numpy(), [t.keyframes[k] for k in batch["keys"]], rtol=1e-6)
+    shutil.copytree(data, tmp_path / "copy")
     with pytest.raises(ConfigError, match="occurs in two datasets"):
         Trainer(load(base={**base, "out": str(tmp_path / "twice"), "keyframe_weight": 1.0,
-                           "data": [{"path": str(data)}, {"path": str(data)}]}))
+                           "data": [{"path": str(data)}, {"path": str(tmp_path / "copy")}]}))
 
 
 def test_start_weights_put_the_first_steps_of_every_episode_at_the_given_weight(data, tmp_path):
