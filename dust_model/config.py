@@ -42,6 +42,10 @@ class DustConfig:
     frame_film: bool = False       # FiLM its conv blocks (patches: its cell tokens) by the instruction (the mean of
                                    # its text tokens), as RT-1
     frame_aux: float = 0.0         # weight of an auxiliary MSE regression of the chunk from its keypoints (0: none)
+    # weight of an auxiliary MSE regression of the action chunk from the condition alone (the mean of its text tokens
+    # after the condition encoder, its query and FiLM; no state): a direct gradient to the reader of the frames and
+    # the instruction, which the flow loss reaches only through the head (0: none; encoders.Encoders.condition)
+    cond_aux: float = 0.0
     # which encoder: "keypoints" (the conv stack and spatial softmax) or "patches" (ViT's patch embedding of the raw
     # frame: sqrt(keypoints) x sqrt(keypoints) cells, each area-averaged to patch_pool x patch_pool pixels)
     frame_encoder: str = "keypoints"

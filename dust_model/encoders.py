@@ -312,6 +312,12 @@ class Encoders(nn.Module):
                                            nn.Linear(256, cfg.chunk * cfg.action_dim))
         self.aux_weight = cfg.frame_aux
         self._aux = None
+        self.cond_aux = None
+        if cfg.cond_aux > 0:   # the chunk from the condition alone (its text tokens' mean), no state: see DustConfig
+            self.cond_aux = nn.Sequential(nn.Linear(cfg.cond_out, 256), nn.GELU(), nn.Linear(256, 256), nn.GELU(),
+                                          nn.Linear(256, cfg.chunk * cfg.action_dim))
+        self.cond_aux_weight = cfg.cond_aux
+        self._cond_aux = None
         self.state = CategorySpecificMLP(n, cfg.state_dim, cfg.hidden, w)
         self.action = ActionEncoder(cfg)
         self.action_out = CategorySpecificMLP(n, w, cfg.hidden, cfg.action_dim)
@@ -350,14 +356,31 @@ class Encoders(nn.Module):
             cond = torch.cat([cond[:, :rows] + learned.to(cond.dtype), cond[:, rows:]], 1)
         out = self.cond(cond, mask)
         out = out if self.cond_film is None else self.cond_film(given, mask, out)
-        return out if self.cond_query is None else self.cond_query(given, mask, out)
+        out = out if self.cond_query is None else self.cond_query(given, mask, out)
+        if self.cond_aux is not None and self.training and "action" in batch:
+            self._cond_aux = self._cond_regression(given, mask, out, batch)
+        return out
+
+    def _cond_regression(self, given, mask, out, batch) -> torch.Tensor:
+        """The masked MSE of the chunk regressed from the mean of the condition's text tokens (of all its real
+        tokens where a sample has no text)."""
+        is_text = given[..., -1] > 0.5
+        pick = mask & is_text
+        pick = torch.where(pick.any(1, keepdim=True), pick, mask)[..., None].to(out.dtype)
+        pooled = (out * pick).sum(1) / pick.sum(1).clamp(min=1)
+        pred = self.cond_aux(pooled).view_as(batch["action"])
+        mk = batch["action_mask"].to(pred.dtype)
+        return ((pred - batch["action"]) ** 2 * mk).sum() / mk.sum().clamp(min=1)
 
     def with_aux(self, total: torch.Tensor, parts: dict) -> tuple[torch.Tensor, dict]:
         """Add the frame encoder's auxiliary loss of this forward pass (if any) to a model's loss and parts."""
         aux, self._aux = self._aux, None
-        if aux is None:
-            return total, parts
-        return total + self.aux_weight * aux, {**parts, "frame_bc": aux.detach()}
+        if aux is not None:
+            total, parts = total + self.aux_weight * aux, {**parts, "frame_bc": aux.detach()}
+        aux, self._cond_aux = self._cond_aux, None
+        if aux is not None:
+            total, parts = total + self.cond_aux_weight * aux, {**parts, "cond_bc": aux.detach()}
+        return total, parts
 
     def action_tokens(self, state, state_mask, actions, tau_a, emb) -> torch.Tensor:
         """[B, 1 + k, width]: the state token, then the noisy action tokens."""

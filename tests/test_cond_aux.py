@@ -1,0 +1,88 @@
+"""arch.cond_aux: the action chunk regressed from the condition alone (encoders.Encoders._cond_regression), as an
+auxiliary loss beside the flow loss: what it regresses from, that its gradient reaches the condition encoder from
+the first step, that it is training-only, and a run with it (the Policy, init_from either way)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dust_model import build as build_model, preset
+from dust_model.flow import masked_mse
+from pipelines.config import load
+from pipelines.policy import Policy
+from pipelines.train import Trainer
+from test_cond_film import acts_on_a_sample, condition, layout, loss_batch
+from test_pipeline_data import build
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return build(tmp_path_factory.mktemp("aux") / "franka", episodes=2, frames=12)
+
+
+def batch_of(cfg, seed: int = 2) -> dict:
+    cond, mask = condition(layout(cfg), np.random.default_rng(seed).normal(size=(2, 10)).astype(np.float32), 3)
+    return loss_batch(cfg, cond, mask)
+
+
+@pytest.mark.parametrize("name", ["dust", "groot_dit", "flare"])
+def test_the_aux_loss_is_the_chunk_regressed_from_the_mean_text_token_and_is_added_with_its_weight(name):
+    cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_aux=0.5)
+    torch.manual_seed(0)
+    model = build_model(name, cfg)
+    batch = batch_of(cfg)
+    total, parts = model.loss(batch, torch.Generator().manual_seed(0))
+    torch.manual_seed(0)
+    plain = build_model(name, preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3))
+    plain.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("enc.cond_aux.")})
+    ref_total, ref_parts = plain.loss(batch, torch.Generator().manual_seed(0))
+    # what it regresses from: the condition's output, averaged over the text tokens (the last source channel)
+    out = model.enc.condition(batch)
+    text = (batch["cond_mask"] & (batch["cond"][..., -1] > 0.5))[..., None].float()
+    assert text.sum() == 3 * 2   # two text tokens per sample
+    pred = model.enc.cond_aux((out * text).sum(1) / text.sum(1)).view_as(batch["action"])
+    want = masked_mse(pred, batch["action"], batch["action_mask"])
+    torch.testing.assert_close(parts["cond_bc"], want)
+    torch.testing.assert_close(model.enc._cond_aux, want)   # the pass above left it for the next loss: clear it
+    model.enc.with_aux(torch.zeros(()), {})
+    torch.testing.assert_close(total, ref_total + 0.5 * want)
+    assert {k: v for k, v in parts.items() if k != "cond_bc"}.keys() == ref_parts.keys()
+    model.eval()   # training-only: an evaluation pass leaves nothing behind for a later loss
+    with torch.no_grad():
+        model.enc.condition(batch)
+    assert model.enc._cond_aux is None
+
+
+def test_its_gradient_reaches_the_condition_encoder_at_the_first_step():
+    """The flow loss reaches Phi_t only once the AdaLN-Zero gates open (step 2); the regression does at once."""
+    base = dict(vision_dim=8, cond_dim=8 + 10 + 3, cond_layers=1)
+    batch = batch_of(preset("tiny", **base))
+    for aux, moves in ((0.0, False), (1.0, True)):
+        torch.manual_seed(0)
+        model = build_model("dust", preset("tiny", **base, cond_aux=aux))
+        model.loss(batch, torch.Generator().manual_seed(0))[0].backward()
+        grads = [p.grad for n, p in model.named_parameters() if n.startswith("enc.cond.")]
+        assert any(g is not None and g.abs().sum() > 0 for g in grads) == moves
+
+
+def test_a_run_with_it_acts_and_init_from_starts_or_drops_its_head(data, tmp_path):
+    base = {"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}]}
+    Trainer(load(base={**base, "out": str(tmp_path / "plain")})).fit()
+    Trainer(load(base={**base, "out": str(tmp_path / "with"), "arch": {"cond_aux": 0.5}})).fit()
+    rows = [line for line in (tmp_path / "with" / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 and all('"loss_cond_bc"' in r for r in rows)
+    policy = Policy.load(tmp_path / "with")
+    assert policy.cfg.cond_aux == 0.5
+    acts_on_a_sample(policy, data)
+    # from a run without it: every weight that run has, the head fresh
+    t = Trainer(load(base={**base, "out": str(tmp_path / "ft"), "arch": {"cond_aux": 0.5},
+                           "init_from": str(tmp_path / "plain")}))
+    head, got = Policy.load(tmp_path / "plain").model.state_dict(), t.model.state_dict()
+    assert all(torch.equal(got[k], v) for k, v in head.items())
+    assert any(k.startswith("enc.cond_aux.") for k in got)
+    # from a run with it into one without: its head is dropped, the rest loads
+    back = Trainer(load(base={**base, "out": str(tmp_path / "back"), "init_from": str(tmp_path / "with")}))
+    src = Policy.load(tmp_path / "with").model.state_dict()
+    assert all(torch.equal(v, src[k]) for k, v in back.model.state_dict().items())
+    assert not any(k.startswith("enc.cond_aux.") for k in back.model.state_dict())
