@@ -161,6 +161,17 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
                                                                        "frame_film": True,
                                                                        "starts": {"steps": 4, "weight": 1.0},
                                                                        "arch": {"cond_layers": 2, "cond_width": 128}}),
+            # ... with the chunk also regressed from the condition alone (`arch.cond_aux = 1`: no state, a direct
+            # gradient to the reader, as bench/binding_probe.py's readers are trained; the flow loss reaches the
+            # reader only through the head)
+            "film_patches_fuse2_demos400_steps4500_starts4_aux1": ("tiny", {"demos": 400, "frames": "patches",
+                                                                            "frame_size": 96, "patch_grid": 4,
+                                                                            "patch_pool": 6, "steps": 4500,
+                                                                            "frame_film": True,
+                                                                            "starts": {"steps": 4, "weight": 1.0},
+                                                                            "arch": {"cond_layers": 2,
+                                                                                     "cond_width": 128,
+                                                                                     "cond_aux": 1.0}}),
             # ... trained on each episode's first 8 steps only (every sample a decision sample: ~96k in 3000 steps),
             # measured by its choice alone (stage `choice`): can this policy learn the choice at all, given the samples?
             "film_patches_fuse2_demos400_starts8_only": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
@@ -272,6 +283,8 @@ def frames_label(variant: str) -> str:
     label += ", FiLM'd by the instruction" if change.get("cond_film") else ""
     label += ", read by the instruction's query" if change.get("cond_query") else ""
     label += ", cells FiLM'd by the instruction" if change.get("frame_film") and change.get("frames") == "patches" else ""
+    label += f", chunk regressed from the condition x{change['arch']['cond_aux']:g}" \
+        if change.get("arch", {}).get("cond_aux") else ""
     label += f", first {change.get('start_steps', 4)} steps x{change['start_weight']:g}" if change.get("start_weight") else ""
     label += f", instruction dropout {change['instruction_dropout']:g}" if change.get("instruction_dropout") else ""
     if change.get("starts"):
