@@ -23,6 +23,13 @@ MiniLM's token states, as `dustdata embed` stores them. Prints one JSON object p
 them all to --out.
 
     python bench/binding_probe.py --layouts 100,400 --readers set,fuse,film
+
+`--policy RUN,...` scores trained policy runs on the same held-out layouts instead, open loop: the way the first
+chunk each samples from the first frame points after `--way-step` actions (the policy's own choice, as the
+diagnose `first` stage counts it closed loop), and for a run with `arch.cond_aux` the way its condition
+regression head's chunk points (what the condition alone holds of the choice, whatever the head makes of it).
+
+    python bench/binding_probe.py --policy out/diag/runs/dust-vision-...-s0 --readers ""
 """
 from __future__ import annotations
 
@@ -229,6 +236,47 @@ def fit(kind: str, train: dict, test: dict, steps: int, seed: int = 0, batch: in
             "train_loss": round(float(loss.detach()), 4), "wall_s": round(time.time() - t0)}
 
 
+def policy_choice(run: Path, test: dict, step: int = 4, batch: int = 50) -> dict:
+    """A trained run on the held-out layouts, open loop from each first frame: the candidate the way of its sampled
+    first chunk picks (xy of its `step`-th action, from the gripper's start), and with arch.cond_aux that of its
+    condition regression head's chunk."""
+    import torch
+
+    from dustdata.sim.dustbench.env import make_env
+    from pipelines.policy import Policy
+
+    policy = Policy.load(run)
+    policy.reset(0)
+    home = {}
+    for task in dict.fromkeys(test["task"].tolist()):   # every layout of a task starts from one home state
+        env = make_env(task, "dustbench_cartesian", TEST_SEED, test["full"].shape[2])
+        home[task] = np.asarray(env.reset(TEST_SEED)["state"], np.float32)
+    ways = {"policy": [], **({"head": []} if policy.cfg.cond_aux > 0 else {})}
+    t0 = time.time()
+    for i in range(0, len(test["text"]), batch):
+        obs = [{"images": {"side": f[0], "wrist": f[1]}, "state": home[task], "instruction": str(text)}
+               for f, text, task in zip(test["full"][i:i + batch], test["text"][i:i + batch],
+                                        test["task"][i:i + batch])]
+        rows = policy.prepare_batch(obs)
+        start = np.stack([r["raw_state"][:2] for r in rows])
+        chunks = np.stack(policy.act_batch(rows))
+        ways["policy"].append(chunks[:, step - 1, :2] - start)
+        if "head" in ways:
+            stack = {k: torch.from_numpy(np.stack([r[k] for r in rows])) for k in ("cond", "cond_mask", "pixels")
+                     if k in rows[0]}
+            with torch.no_grad():
+                enc = policy.model.enc
+                pred = enc.cond_regression(stack["cond"], stack["cond_mask"], enc.condition(stack)).numpy()
+            head = [policy.normalizer.denormalize_action(r["embodiment"], a, r["raw_state"]) for r, a in zip(rows, pred)]
+            ways["head"].append(np.stack(head)[:, step - 1, :2] - start)
+    out = {"run": run.name, "way_step": step, "wall_s": round(time.time() - t0)}
+    for name, parts in ways.items():   # a way: the candidate whose direction from the start is nearest it
+        right = chosen(test, np.concatenate(parts), "way4") == test["named"]
+        out[name] = {"choice": round(float(right.mean()), 3), "per_task": {
+            t: round(float(right[test["task"] == t].mean()), 3) for t in dict.fromkeys(test["task"].tolist())}}
+    return out
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--layouts", default="100,400", help="training layouts per task (seeds 0..N-1), comma-separated")
@@ -245,6 +293,9 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache", type=Path, default=REPO / "out" / "binding_probe")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "diagnosis" / "binding_probe.json")
+    p.add_argument("--policy", default="", help="trained runs to score open loop on the held-out layouts (see above), "
+                   "comma-separated; their results go to --out under `policy-<run>`")
+    p.add_argument("--way-step", type=int, default=4, help="--policy: the action of the first chunk whose xy is the way")
     args = p.parse_args()
 
     import cv2
@@ -262,7 +313,8 @@ def main() -> int:
         tok, mask = text_tokens(text)
         small = frames if args.frame_size == frames.shape[2] else np.stack([[cv2.resize(
             f, (args.frame_size, args.frame_size), interpolation=cv2.INTER_AREA) for f in two] for two in frames])
-        return {"frames": small, "cells": cells(frames, args.grid, args.pool), "tok": tok, "mask": mask, "task": np.concatenate(
+        return {"frames": small, "cells": cells(frames, args.grid, args.pool), "tok": tok, "mask": mask, "text": text,
+                "full": frames, "task": np.concatenate(
                 [[t] * len(q["text"]) for t, q in zip(TASKS, parts)]), "xy": [x for q in parts for x in q["xy"]],
                 "named": np.concatenate([q["named"] for q in parts]), "tcp": np.concatenate([q["tcp"] for q in parts]),
                 "rank": np.concatenate([np.arange(len(q["text"])) for q in parts])}   # the layout's place in its task
@@ -274,6 +326,16 @@ def main() -> int:
     test = gather(range(TEST_SEED, TEST_SEED + args.test))
     chance = float(np.mean([1 / len(x) for x in test["xy"]]))
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
+    for run in [Path(r) for r in args.policy.split(",") if r]:
+        key = f"policy-{run.name}-way{args.way_step}-t{args.test}"
+        if key not in results:
+            results[key] = {**policy_choice(run, test, args.way_step), "test_per_task": args.test,
+                            "chance": round(chance, 3)}
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(results, indent=1) + "\n")
+        print(json.dumps({key: results[key]}), flush=True)
+    if not [k for k in args.readers.split(",") if k]:
+        return 0
     every = gather(range(0, max(sizes)))
     for n in sizes:
         train = first(every, n)

@@ -316,7 +316,7 @@ class Encoders(nn.Module):
         if cfg.cond_aux > 0:   # the chunk from the condition alone (its text tokens' mean), no state: see DustConfig
             self.cond_aux = nn.Sequential(nn.Linear(cfg.cond_out, 256), nn.GELU(), nn.Linear(256, 256), nn.GELU(),
                                           nn.Linear(256, cfg.chunk * cfg.action_dim))
-        self.cond_aux_weight = cfg.cond_aux
+        self.cond_aux_weight, self.chunk, self.action_dim = cfg.cond_aux, cfg.chunk, cfg.action_dim
         self._cond_aux = None
         self.state = CategorySpecificMLP(n, cfg.state_dim, cfg.hidden, w)
         self.action = ActionEncoder(cfg)
@@ -358,19 +358,21 @@ class Encoders(nn.Module):
         out = out if self.cond_film is None else self.cond_film(given, mask, out)
         out = out if self.cond_query is None else self.cond_query(given, mask, out)
         if self.cond_aux is not None and self.training and "action" in batch:
-            self._cond_aux = self._cond_regression(given, mask, out, batch)
+            pred = self.cond_regression(batch["cond"], mask, out)
+            mk = batch["action_mask"].to(pred.dtype)
+            self._cond_aux = ((pred - batch["action"]) ** 2 * mk).sum() / mk.sum().clamp(min=1)
         return out
 
-    def _cond_regression(self, given, mask, out, batch) -> torch.Tensor:
-        """The masked MSE of the chunk regressed from the mean of the condition's text tokens (of all its real
-        tokens where a sample has no text)."""
-        is_text = given[..., -1] > 0.5
-        pick = mask & is_text
+    def cond_regression(self, given: torch.Tensor, mask: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """`arch.cond_aux`'s chunk [B, k, d_a] (normalized), regressed from the mean of the condition's text tokens
+        (of all its real tokens where a sample has no text): given, Phi_t as the loader built it; out, the condition
+        as `condition` returns it. bench/binding_probe.py --policy scores the way it points on new layouts."""
+        if self.cond_aux is None:
+            raise ValueError("this model has no condition regression head (arch.cond_aux = 0)")
+        pick = mask & (given[..., -1] > 0.5)
         pick = torch.where(pick.any(1, keepdim=True), pick, mask)[..., None].to(out.dtype)
         pooled = (out * pick).sum(1) / pick.sum(1).clamp(min=1)
-        pred = self.cond_aux(pooled).view_as(batch["action"])
-        mk = batch["action_mask"].to(pred.dtype)
-        return ((pred - batch["action"]) ** 2 * mk).sum() / mk.sum().clamp(min=1)
+        return self.cond_aux(pooled).view(len(out), self.chunk, self.action_dim)
 
     def with_aux(self, total: torch.Tensor, parts: dict) -> tuple[torch.Tensor, dict]:
         """Add the frame encoder's auxiliary loss of this forward pass (if any) to a model's loss and parts."""

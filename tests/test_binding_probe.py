@@ -65,3 +65,25 @@ def test_every_reader_trains_and_scores_on_recorded_first_frames(bp, tmp_path, m
     capsys.readouterr()
     assert bp.main() == 0
     assert json.loads(out.read_text()) == got
+
+
+def test_a_trained_run_is_scored_open_loop_with_its_condition_head(bp, tmp_path, monkeypatch):
+    from pipelines.config import load
+    from pipelines.train import Trainer
+    from test_pipeline_data import build
+
+    data = build(tmp_path / "cart", "dustbench_cartesian", episodes=2, frames=10)
+    run = tmp_path / "run"
+    Trainer(load(base={"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "out": str(run),
+                       "data": [{"path": str(data)}], "frames": "patches", "frame_size": 96, "patch_grid": 4,
+                       "patch_pool": 6, "arch": {"cond_aux": 0.5}})).fit()
+    out = tmp_path / "probe.json"
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    monkeypatch.setattr(sys, "argv", ["binding_probe.py", "--readers", "", "--test", "1", "--policy", str(run),
+                                      "--cache", str(tmp_path / "cache"), "--out", str(out)])
+    assert bp.main() == 0
+    (key, got), = json.loads(out.read_text()).items()
+    assert key == "policy-run-way4-t1" and got["way_step"] == 4
+    for name in ("policy", "head"):   # the sampled chunk's way, and the condition regression head's
+        assert 0 <= got[name]["choice"] <= 1 and len(got[name]["per_task"]) == 6, name
+    assert bp.main() == 0 and json.loads(out.read_text())[key] == got   # kept, not scored again

@@ -43,6 +43,7 @@ def test_the_aux_loss_is_the_chunk_regressed_from_the_mean_text_token_and_is_add
     assert text.sum() == 3 * 2   # two text tokens per sample
     pred = model.enc.cond_aux((out * text).sum(1) / text.sum(1)).view_as(batch["action"])
     want = masked_mse(pred, batch["action"], batch["action_mask"])
+    torch.testing.assert_close(model.enc.cond_regression(batch["cond"], batch["cond_mask"], out), pred)
     torch.testing.assert_close(parts["cond_bc"], want)
     torch.testing.assert_close(model.enc._cond_aux, want)   # the pass above left it for the next loss: clear it
     model.enc.with_aux(torch.zeros(()), {})
@@ -52,6 +53,8 @@ def test_the_aux_loss_is_the_chunk_regressed_from_the_mean_text_token_and_is_add
     with torch.no_grad():
         model.enc.condition(batch)
     assert model.enc._cond_aux is None
+    with pytest.raises(ValueError, match="no condition regression head"):
+        plain.enc.cond_regression(batch["cond"], batch["cond_mask"], out)
 
 
 def test_its_gradient_reaches_the_condition_encoder_at_the_first_step():
