@@ -172,6 +172,18 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
                                                                             "arch": {"cond_layers": 2,
                                                                                      "cond_width": 128,
                                                                                      "cond_aux": 1.0}}),
+            # ... with the chunks relative to the state they start from (`action_frame = "relative"`): in the absolute
+            # frame the first chunks toward two candidates differ by a few cm of a workspace-wide normalization, a
+            # small share of a decision sample's loss; relative, normalized by the differences' own spread, which way
+            # the arm sets off is most of it
+            "film_patches_fuse2_demos400_steps4500_starts4_rel": ("tiny", {"demos": 400, "frames": "patches",
+                                                                           "frame_size": 96, "patch_grid": 4,
+                                                                           "patch_pool": 6, "steps": 4500,
+                                                                           "frame_film": True,
+                                                                           "action_frame": "relative",
+                                                                           "starts": {"steps": 4, "weight": 1.0},
+                                                                           "arch": {"cond_layers": 2,
+                                                                                    "cond_width": 128}}),
             # ... trained on each episode's first 8 steps only (every sample a decision sample: ~96k in 3000 steps),
             # measured by its choice alone (stage `choice`): can this policy learn the choice at all, given the samples?
             "film_patches_fuse2_demos400_starts8_only": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
@@ -287,6 +299,7 @@ def frames_label(variant: str) -> str:
         if change.get("arch", {}).get("cond_aux") else ""
     label += f", first {change.get('start_steps', 4)} steps x{change['start_weight']:g}" if change.get("start_weight") else ""
     label += f", instruction dropout {change['instruction_dropout']:g}" if change.get("instruction_dropout") else ""
+    label += ", relative chunks" if change.get("action_frame") == "relative" else ""
     if change.get("starts"):
         st = change["starts"]
         label += (f", only the first {st['steps']} steps" if st.get("only") else
@@ -1206,7 +1219,9 @@ def probe_choice_table() -> list[str]:
     path = KEPT / "binding_probe.json"
     if not path.exists():
         return []
-    rows = json.loads(path.read_text())
+    every = json.loads(path.read_text())
+    rows = {k: r for k, r in every.items() if not k.startswith("policy-")}
+    runs = {k: r for k, r in every.items() if k.startswith("policy-")}
     lines = ["## 12. Can a reader trained on the answer choose? (`bench/binding_probe.py`)", "",
              "Small readers of the first frame (both cameras' raw cells, each with its position and camera) and the "
              "instruction (MiniLM's token states), trained on the training layouts' first frames with the answer "
@@ -1226,9 +1241,25 @@ def probe_choice_table() -> list[str]:
                      + " | ".join(f"{100 * r['per_task'].get(t, float('nan')):.0f}" for t in TASKS)
                      + f" | {100 * r['choice']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] | {r['r2'][0]:.2f}, {r['r2'][1]:.2f} | "
                      f"{r['train_loss']:.4f} | {r['wall_s']} |")
-    chance = next(iter(rows.values()))["chance"]
-    return lines + ["", f"Chance: {100 * chance:.0f}%. The expert's own way after 4 steps picks the named object in "
-                        f"98% of these layouts. Wall times on the AMD EPYC kind, a training run paused beside them.", ""]
+    chance = next(iter(every.values()))["chance"]
+    lines += ["", f"Chance: {100 * chance:.0f}%. The expert's own way after 4 steps picks the named object in "
+                  f"98% of these layouts. Wall times on the AMD EPYC kind, a training run paused beside them.", ""]
+    if runs:
+        lines += ["The vision policies on the same held-out layouts, open loop (`binding_probe.py --policy`): from each "
+                  "first frame and the home state, the way the first sampled chunk points after its 4th action "
+                  "(`policy`), and for a run with `arch.cond_aux` the way its condition regression head's chunk points "
+                  "(`head`: what the condition alone holds of the choice, whatever the action head makes of it).", "",
+                  "| run | output | " + " | ".join(TASKS) + " | choice [95%] |", "|---|---|" + "---|" * (len(TASKS) + 1)]
+        for key, r in runs.items():
+            for name in ("policy", "head"):
+                if name in r:
+                    n = r["test_per_task"] * len(r[name]["per_task"])
+                    lo, hi = wilson(round(r[name]["choice"] * n), n)
+                    lines.append(f"| {r['run']} | {name} | " + " | ".join(
+                        f"{100 * r[name]['per_task'].get(t, float('nan')):.0f}" for t in TASKS)
+                        + f" | {100 * r[name]['choice']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] |")
+        lines.append("")
+    return lines
 
 
 def which_table(out: Path, args) -> list[str]:
