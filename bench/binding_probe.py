@@ -16,6 +16,10 @@ if one can, the inputs hold the choice and what the policy lacks is the teaching
     film     the frame cells FiLM'd by the sentence vector (RT-1, BC-Z), then the same two layers
     keypoints       `frames = "learned"`'s conv stack and spatial softmax over the raw frames, then `fuse`'s layers
     keypoints_film  the same with its conv blocks FiLM'd by the sentence vector (`frame_film`, RT-1's conditioning)
+    policy   the vision policy's own condition path, built by dust_model: Phi_t laid out as the loader lays it,
+             `frames = "patches"` with `frame_film` (cells FiLM'd before the condition encoder's LayerNorm), the
+             condition encoder (`arch.cond_layers = 2`, width 128), and `arch.cond_aux`'s readout: the mean of the
+             text tokens after it, through its MLP (`policy_nofilm`: the same without the FiLM)
 
 The frames are the raw cells `frames = "patches"` gives the head (each camera's frame cut into g x g cells, each
 area-averaged to p x p pixels, with its 2-D sin-cos position and the camera's one-hot); the instruction is
@@ -121,6 +125,8 @@ def reader(kind: str, d_cell: int, d_text: int, n_cells: int, width: int = 128, 
     from dust_model import DustConfig
     from dust_model.encoders import PixelEncoder
 
+    if kind.startswith("policy"):
+        return policy_reader(kind == "policy", d_text, size)
     keypoints = kind.startswith("keypoints")
     if keypoints:   # `frames = "learned"`'s encoder as the policy builds it: a conv stack and a spatial softmax,
         # 16 keypoints per camera; keypoints_film FiLMs its conv blocks by the sentence vector (`frame_film`)
@@ -165,6 +171,36 @@ def reader(kind: str, d_cell: int, d_text: int, n_cells: int, width: int = 128, 
     return Reader()
 
 
+def policy_reader(film: bool, d_text: int, size: int):
+    """The policy's condition path as a reader (the module docstring): raw frames [B, 2, S, S, 3], the instruction's
+    token states and mask -> [B, 2], through Encoders.condition and Encoders.cond_regression (chunk 1, 2 dims)."""
+    import torch
+    from torch import nn
+
+    from dust_model import preset
+    from dust_model.encoders import Encoders
+    from pipelines.condition import ConditionLayout, build_condition
+
+    lay = ConditionLayout(("side", "wrist"), vision_dim=64, text_dim=d_text, grid=4, max_text_tokens=TEXT_TOKENS,
+                          pixels=(size, 16))
+    cfg = preset("small", vision_dim=64, cond_dim=lay.dim, frame_cameras=2, frame_size=size, keypoints=16,
+                 frame_encoder="patches", patch_pool=size // 4 // 4, frame_film=film, cond_layers=2, cond_width=128,
+                 cond_aux=1.0, chunk=1, action_dim=2)
+
+    class Reader(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.enc = Encoders(cfg, vision=False)
+
+        def forward(self, frames, t, m):
+            cond, mask = build_condition({"side": None, "wrist": None}, t.numpy(), m.numpy(), lay)
+            batch = {"cond": torch.from_numpy(cond), "cond_mask": torch.from_numpy(mask), "pixels": frames}
+            out = self.enc.condition(batch)
+            return self.enc.cond_regression(batch["cond"], batch["cond_mask"], out)[:, 0]
+
+    return Reader()
+
+
 def answer(d: dict, target: str) -> np.ndarray:
     """The regression target [n, 2]: `named`, the named object's xy; `way<K>`, the demo's gripper displacement
     after K control steps (what the demos teach, with no label of which object is named)."""
@@ -203,7 +239,7 @@ def fit(kind: str, train: dict, test: dict, steps: int, seed: int = 0, batch: in
     extra = np.concatenate([pos, cam], 1)
 
     def inputs(d):
-        if kind.startswith("keypoints"):   # the raw frames, as the policy's loader gives them
+        if kind.startswith(("keypoints", "policy")):   # the raw frames, as the policy's loader gives them
             return (torch.tensor(d["frames"]), torch.tensor(d["tok"]), torch.tensor(d["mask"]))
         c = np.concatenate([d["cells"], np.broadcast_to(extra, (len(d["cells"]), *extra.shape))], -1)
         return (torch.tensor(c, dtype=torch.float32), torch.tensor(d["tok"]), torch.tensor(d["mask"]))
@@ -290,6 +326,7 @@ def main() -> int:
                    "(`frame_size`, the learned encoder's default)")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch", type=int, default=128)
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (one-cycle); the policy trains at 3e-4")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache", type=Path, default=REPO / "out" / "binding_probe")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "diagnosis" / "binding_probe.json")
@@ -340,14 +377,15 @@ def main() -> int:
     for n in sizes:
         train = first(every, n)
         for kind in [k for k in args.readers.split(",") if k]:   # none: only record the scenes
-            frames = f"f{args.frame_size}" if kind.startswith("keypoints") else f"g{args.grid}p{args.pool}"
-            key = f"{kind}-{args.target}-n{n}-{frames}-steps{args.steps}b{args.batch}-s{args.seed}"
+            frames = f"f{args.frame_size}" if kind.startswith(("keypoints", "policy")) else f"g{args.grid}p{args.pool}"
+            key = f"{kind}-{args.target}-n{n}-{frames}-steps{args.steps}b{args.batch}-s{args.seed}" + \
+                ("" if args.lr == 1e-3 else f"-lr{args.lr:g}")
             if key in results:
                 print(json.dumps({key: results[key]}), flush=True)
                 continue
-            got = fit(kind, train, test, args.steps, args.seed, args.batch, target=args.target)
-            results[key] = {**got, "layouts_per_task": n, "test_per_task": args.test,
-                            "target": args.target, "steps": args.steps, "batch": args.batch, "chance": round(chance, 3)}
+            got = fit(kind, train, test, args.steps, args.seed, args.batch, args.lr, target=args.target)
+            results[key] = {**got, "layouts_per_task": n, "test_per_task": args.test, "target": args.target,
+                            "steps": args.steps, "batch": args.batch, "lr": args.lr, "chance": round(chance, 3)}
             print(json.dumps({key: results[key]}), flush=True)
             args.out.parent.mkdir(parents=True, exist_ok=True)
             args.out.write_text(json.dumps(results, indent=1) + "\n")

@@ -47,12 +47,13 @@ def test_the_choice_of_an_answer_is_the_nearest_candidate_or_the_one_its_way_poi
 def test_every_reader_trains_and_scores_on_recorded_first_frames(bp, tmp_path, monkeypatch, capsys):
     out = tmp_path / "probe.json"
     args = ["binding_probe.py", "--layouts", "2", "--test", "2", "--steps", "2", "--batch", "4", "--frame-size", "32",
-            "--readers", "set,fuse,film,keypoints,keypoints_film", "--cache", str(tmp_path / "cache"), "--out", str(out)]
+            "--readers", "set,fuse,film,keypoints,keypoints_film,policy,policy_nofilm", "--cache", str(tmp_path / "cache"),
+            "--out", str(out)]
     monkeypatch.setenv("MUJOCO_GL", "egl")
     monkeypatch.setattr(sys, "argv", args)
     assert bp.main() == 0
     got = json.loads(out.read_text())
-    assert len(got) == 5
+    assert len(got) == 7
     for key, r in got.items():
         assert 0 <= r["choice"] <= 1 and len(r["per_task"]) == 6 and r["layouts_per_task"] == 2, key
     z = np.load(tmp_path / "cache" / "open_drawer-0-2.npz")
