@@ -184,6 +184,20 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
                                                                            "starts": {"steps": 4, "weight": 1.0},
                                                                            "arch": {"cond_layers": 2,
                                                                                     "cond_width": 128}}),
+            # ... _starts4_rel with the chunk also regressed from the condition alone at 10x note 60's weight
+            # (`arch.cond_aux = 10`): the probe's own target inside the policy. In bench/binding_probe.py the policy's
+            # condition path, trained on the demos' 4-step displacement (standardized), chose in 71% of new layouts
+            # after 64k first frames at the policy's batch and learning rate; relative chunks are that displacement
+            # (not where the gripper is), and the weight makes up for min-max units ~4x the displacement's spread
+            "film_patches_fuse2_demos400_steps4500_starts4_rel_aux10": ("tiny", {"demos": 400, "frames": "patches",
+                                                                                 "frame_size": 96, "patch_grid": 4,
+                                                                                 "patch_pool": 6, "steps": 4500,
+                                                                                 "frame_film": True,
+                                                                                 "action_frame": "relative",
+                                                                                 "starts": {"steps": 4, "weight": 1.0},
+                                                                                 "arch": {"cond_layers": 2,
+                                                                                          "cond_width": 128,
+                                                                                          "cond_aux": 10.0}}),
             # ... trained on each episode's first 8 steps only (every sample a decision sample: ~96k in 3000 steps),
             # measured by its choice alone (stage `choice`): can this policy learn the choice at all, given the samples?
             "film_patches_fuse2_demos400_starts8_only": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
