@@ -81,6 +81,12 @@ PATCH_PIXELS = 24   # stage `setprobe`, tower `patches`: each frame's cells pool
 SET_PROBE = {"width": 64, "heads": 4, "lr": 2e-3, "batch": 256, "epochs": 60}   # stage `setprobe`
 TOWER_FIT = {"steps": 1500, "batch_size": 64}   # dustdata tower fit's defaults otherwise (128 wide, 4 layers)
 # One change each against `base` (the reproduction's recipe), the same for every model: name -> (tower, config).
+# the recipe of the 400-demo raw-patch runs (section 4): 96 x 96 frames cut into 4 x 4 cells of 6 x 6 pixels, 4500
+# steps; FUSE2: two self-attention layers over the condition at width 128; STARTS4: each episode's first 4 steps drawn
+# again by a second entry of the same datasets, at weight 1
+PATCHES400 = {"demos": 400, "frames": "patches", "frame_size": 96, "patch_grid": 4, "patch_pool": 6, "steps": 4500}
+FUSE2 = {"cond_layers": 2, "cond_width": 128}
+STARTS4 = {"steps": 4, "weight": 1.0}
 VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": ("mae", {}),
             "mae_grid8": ("mae", {"vision_grid": 8}), "steps6000": ("tiny", {"steps": 6000}),
             # self-attention over Phi_t before the head (GR00T's vl_self_attention): the frame and instruction
@@ -130,85 +136,47 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             # place, a reader whose query is the instruction chooses the named object on new layouts in 74% of them
             # from 400 layouts per task (58% from 100), two self-attention layers over cells and words in 62% (54%).
             # Raw patches, fusion, 400 demos per task, 4500 steps
-            "query_patches_fuse2_demos400_steps4500": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
-                                                                "patch_grid": 4, "patch_pool": 6, "steps": 4500,
-                                                                "cond_query": True,
-                                                                "arch": {"cond_layers": 2, "cond_width": 128}}),
+            "query_patches_fuse2_demos400_steps4500": ("tiny", {**PATCHES400, "cond_query": True, "arch": FUSE2}),
             # ... with each cell's token FiLM'd by the instruction before the condition encoder (`frame_film`) in
             # place of the query: in bench/binding_probe.py the most sample-efficient reader of the three (trained on
             # the demos' own first 4 steps for 500 steps, 64% against the query's 54% and fusion's 50%)
-            "film_patches_fuse2_demos400_steps4500": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
-                                                               "patch_grid": 4, "patch_pool": 6, "steps": 4500,
-                                                               "frame_film": True,
-                                                               "arch": {"cond_layers": 2, "cond_width": 128}}),
+            "film_patches_fuse2_demos400_steps4500": ("tiny", {**PATCHES400, "frame_film": True, "arch": FUSE2}),
             # ... query_patches_fuse2_demos400_steps4500 with each episode's first 4 steps weighted 5x in the action
             # loss (`start_weight`): 14% of the samples, 45% of the loss. In bench/binding_probe.py (note 54) the
             # query reader needs ~250k decision samples to choose in 68% of new layouts; the policy run sees ~20k
-            "query_patches_fuse2_demos400_steps4500_start5": ("tiny", {"demos": 400, "frames": "patches",
-                                                                       "frame_size": 96, "patch_grid": 4,
-                                                                       "patch_pool": 6, "steps": 4500,
-                                                                       "cond_query": True, "start_weight": 5.0,
-                                                                       "start_steps": 4,
-                                                                       "arch": {"cond_layers": 2, "cond_width": 128}}),
+            "query_patches_fuse2_demos400_steps4500_start5": ("tiny", {**PATCHES400, "cond_query": True,
+                                                                       "start_weight": 5.0, "start_steps": 4,
+                                                                       "arch": FUSE2}),
             # ... film_patches_fuse2_demos400_steps4500 with each episode's first 4 steps drawn again by a second
             # mixture entry of the same datasets (`starts = 4`, weight 1: half of every batch, so ~57% of the samples
             # are first steps, ~82k decision samples in 4500 steps against ~20k). A weight made the ~20k louder
             # (query_..._start5, note 57); this gives more of them. In bench/binding_probe.py the FiLM'd reader
             # chose in 64% of new layouts after 500 steps of 128 (64k decision samples)
-            "film_patches_fuse2_demos400_steps4500_starts4": ("tiny", {"demos": 400, "frames": "patches",
-                                                                       "frame_size": 96, "patch_grid": 4,
-                                                                       "patch_pool": 6, "steps": 4500,
-                                                                       "frame_film": True,
-                                                                       "starts": {"steps": 4, "weight": 1.0},
-                                                                       "arch": {"cond_layers": 2, "cond_width": 128}}),
+            "film_patches_fuse2_demos400_steps4500_starts4": ("tiny", {**PATCHES400, "frame_film": True,
+                                                                       "starts": STARTS4, "arch": FUSE2}),
             # ... with the chunk also regressed from the condition alone (`arch.cond_aux = 1`: no state, a direct
             # gradient to the reader, as bench/binding_probe.py's readers are trained; the flow loss reaches the
             # reader only through the head)
-            "film_patches_fuse2_demos400_steps4500_starts4_aux1": ("tiny", {"demos": 400, "frames": "patches",
-                                                                            "frame_size": 96, "patch_grid": 4,
-                                                                            "patch_pool": 6, "steps": 4500,
-                                                                            "frame_film": True,
-                                                                            "starts": {"steps": 4, "weight": 1.0},
-                                                                            "arch": {"cond_layers": 2,
-                                                                                     "cond_width": 128,
-                                                                                     "cond_aux": 1.0}}),
-            # ... with the chunks relative to the state they start from (`action_frame = "relative"`): in the absolute
-            # frame the first chunks toward two candidates differ by a few cm of a workspace-wide normalization, a
-            # small share of a decision sample's loss; relative, normalized by the differences' own spread, which way
-            # the arm sets off is most of it
-            "film_patches_fuse2_demos400_steps4500_starts4_rel": ("tiny", {"demos": 400, "frames": "patches",
-                                                                           "frame_size": 96, "patch_grid": 4,
-                                                                           "patch_pool": 6, "steps": 4500,
-                                                                           "frame_film": True,
-                                                                           "action_frame": "relative",
-                                                                           "starts": {"steps": 4, "weight": 1.0},
-                                                                           "arch": {"cond_layers": 2,
-                                                                                    "cond_width": 128}}),
-            # ... _starts4_rel with the chunk also regressed from the condition alone at 10x note 60's weight
-            # (`arch.cond_aux = 10`): the probe's own target inside the policy. In bench/binding_probe.py the policy's
-            # condition path, trained on the demos' 4-step displacement (standardized), chose in 71% of new layouts
-            # after 64k first frames at the policy's batch and learning rate; relative chunks are that displacement
-            # (not where the gripper is), and the weight makes up for min-max units ~4x the displacement's spread
-            "film_patches_fuse2_demos400_steps4500_starts4_rel_aux10": ("tiny", {"demos": 400, "frames": "patches",
-                                                                                 "frame_size": 96, "patch_grid": 4,
-                                                                                 "patch_pool": 6, "steps": 4500,
-                                                                                 "frame_film": True,
+            "film_patches_fuse2_demos400_steps4500_starts4_aux1": ("tiny", {**PATCHES400, "frame_film": True,
+                                                                            "starts": STARTS4,
+                                                                            "arch": {**FUSE2, "cond_aux": 1.0}}),
+            # ... with the chunks relative to the state they start from (`action_frame = "relative"`) and the
+            # regression at 10x the weight: the probe's own target inside the policy. In bench/binding_probe.py the
+            # policy's condition path, regressed on the demos' 4-step displacement (standardized), chose in 71% of
+            # new layouts after 64k first frames at the policy's batch and learning rate (note 60). Relative chunks
+            # are that displacement rather than where the gripper is; in min-max units (a half-range of ~0.2 m) its
+            # spread (~0.05 m) is ~4x smaller than standardized, and 10x the weight makes up for it
+            "film_patches_fuse2_demos400_steps4500_starts4_rel_aux10": ("tiny", {**PATCHES400, "frame_film": True,
                                                                                  "action_frame": "relative",
-                                                                                 "starts": {"steps": 4, "weight": 1.0},
-                                                                                 "arch": {"cond_layers": 2,
-                                                                                          "cond_width": 128,
-                                                                                          "cond_aux": 10.0}}),
+                                                                                 "starts": STARTS4,
+                                                                                 "arch": {**FUSE2, "cond_aux": 10.0}}),
             # ... trained on each episode's first 8 steps only (every sample a decision sample: ~96k in 3000 steps),
             # measured by its choice alone (stage `choice`): can this policy learn the choice at all, given the samples?
-            "film_patches_fuse2_demos400_starts8_only": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
-                                                                  "patch_grid": 4, "patch_pool": 6, "steps": 3000,
-                                                                  "frame_film": True,
+            "film_patches_fuse2_demos400_starts8_only": ("tiny", {**PATCHES400, "steps": 3000, "frame_film": True,
                                                                   "starts": {"steps": 8, "weight": 1.0, "only": True},
-                                                                  "arch": {"cond_layers": 2, "cond_width": 128}}),
+                                                                  "arch": FUSE2}),
             # ... the same without the query: what 400 layouts per task alone do to raw patches
-            "patches_fuse2_demos400_steps4500": ("tiny", {"demos": 400, "frames": "patches", "frame_size": 96,
-                                                          "patch_grid": 4, "patch_pool": 6, "steps": 4500,
-                                                          "arch": {"cond_layers": 2, "cond_width": 128}}),
+            "patches_fuse2_demos400_steps4500": ("tiny", {**PATCHES400, "arch": FUSE2}),
             # ... fuse2_demos100_pos_steps4500 for 3x the steps again, keeping an EMA of the weights (evaluated with
             # it): does the vision policy learn the choice of object at all, given the steps?
             "fuse2_demos100_pos_steps13500_ema": ("tiny", {"demos": 100, "cond_positions": True, "steps": 13500,
@@ -1234,8 +1202,8 @@ def probe_choice_table() -> list[str]:
     if not path.exists():
         return []
     every = json.loads(path.read_text())
-    rows = {k: r for k, r in every.items() if not k.startswith("policy-")}
-    runs = {k: r for k, r in every.items() if k.startswith("policy-")}
+    rows = {k: r for k, r in every.items() if "run" not in r}   # readers trained here
+    runs = {k: r for k, r in every.items() if "run" in r}       # policy runs scored (--policy)
     lines = ["## 12. Can a reader trained on the answer choose? (`bench/binding_probe.py`)", "",
              "Small readers of the first frame (both cameras' raw cells, each with its position and camera) and the "
              "instruction (MiniLM's token states), trained on the training layouts' first frames with the answer "
@@ -1244,14 +1212,18 @@ def probe_choice_table() -> list[str]:
              "the candidate the answer picks (nearest to the xy; for a way, as section 11 counts). Readers: `set`, "
              "the instruction's sentence vector as the query of one cross-attention over the cells; `fuse`, two "
              "self-attention layers over cells, words and a readout token; `film`, the cells FiLM'd by the sentence "
-             "vector, then `fuse`'s layers. Batch 128, AdamW, one seed.", "",
+             "vector, then `fuse`'s layers; `policy`, the vision policy's own condition path (raw patches FiLM'd, two "
+             "layers at width 128, `arch.cond_aux`'s readout), `policy_nofilm` the same without the FiLM. Steps x "
+             "batch, AdamW at lr 1e-3 (one-cycle) unless given, one seed.", "",
              "| reader | answer | layouts per task | cells | steps | " + " | ".join(TASKS)
              + " | choice [95%] | R^2 (x, y) | train loss | wall (s) |", "|---|---|---|---|---|" + "---|" * (len(TASKS) + 4)]
     for key, r in rows.items():
         n = r["test_per_task"] * len(r["per_task"])
         lo, hi = wilson(round(r["choice"] * n), n)
         cells = key.split("-")[3]
-        lines.append(f"| {key.split('-')[0]} | {r['target']} | {r['layouts_per_task']} | {cells} | {r['steps']} | "
+        lr = r.get("lr", 1e-3)
+        steps = f"{r['steps']} x {r.get('batch', 128)}" + ("" if lr == 1e-3 else f", lr {lr:g}")
+        lines.append(f"| {key.split('-')[0]} | {r['target']} | {r['layouts_per_task']} | {cells} | {steps} | "
                      + " | ".join(f"{100 * r['per_task'].get(t, float('nan')):.0f}" for t in TASKS)
                      + f" | {100 * r['choice']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] | {r['r2'][0]:.2f}, {r['r2'][1]:.2f} | "
                      f"{r['train_loss']:.4f} | {r['wall_s']} |")
