@@ -225,8 +225,10 @@ def chosen(d: dict, pred: np.ndarray, target: str) -> np.ndarray:
 
 
 def fit(kind: str, train: dict, test: dict, steps: int, seed: int = 0, batch: int = 128, lr: float = 1e-3,
-        target: str = "named") -> dict:
-    """Train one reader on `train`'s answers; score it on `test`: the choice its answer implies, and R^2."""
+        target: str = "named", shift: int = 0) -> dict:
+    """Train one reader on `train`'s answers; score it on `test`: the choice its answer implies, and R^2. `shift`:
+    the training frames of a reader of raw frames moved by up to that many pixels per batch, as the loader's
+    `frame_shift` moves them (never the test frames)."""
     import torch
 
     from dust_model.blocks import POS_FEATURES, sincos_2d
@@ -253,9 +255,15 @@ def fit(kind: str, train: dict, test: dict, steps: int, seed: int = 0, batch: in
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps, pct_start=0.05)
     g = torch.Generator().manual_seed(seed)
     t0 = time.time()
+    from pipelines.data import shift_frames
+
+    rng = np.random.default_rng(seed)
     for _ in range(steps):
         idx = torch.randint(len(ct), (batch,), generator=g)
-        loss = torch.nn.functional.mse_loss(net(ct[idx], tt[idx], mt[idx]), yt[idx])
+        frames = ct[idx]
+        if shift and frames.dtype == torch.uint8:
+            frames = torch.from_numpy(shift_frames(frames.numpy(), shift, rng))
+        loss = torch.nn.functional.mse_loss(net(frames, tt[idx], mt[idx]), yt[idx])
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -327,6 +335,8 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch", type=int, default=128)
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (one-cycle); the policy trains at 3e-4")
+    p.add_argument("--shift", type=int, default=0, help="readers of raw frames (keypoints, policy): move the training "
+                   "frames by up to this many pixels, as `frame_shift` (the policy's default 4) does")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache", type=Path, default=REPO / "out" / "binding_probe")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "diagnosis" / "binding_probe.json")
@@ -379,13 +389,15 @@ def main() -> int:
         for kind in [k for k in args.readers.split(",") if k]:   # none: only record the scenes
             frames = f"f{args.frame_size}" if kind.startswith(("keypoints", "policy")) else f"g{args.grid}p{args.pool}"
             key = f"{kind}-{args.target}-n{n}-{frames}-steps{args.steps}b{args.batch}-s{args.seed}" + \
-                ("" if args.lr == 1e-3 else f"-lr{args.lr:g}")
+                ("" if args.lr == 1e-3 else f"-lr{args.lr:g}") + (f"-shift{args.shift}" if args.shift else "")
             if key in results:
                 print(json.dumps({key: results[key]}), flush=True)
                 continue
-            got = fit(kind, train, test, args.steps, args.seed, args.batch, args.lr, target=args.target)
+            got = fit(kind, train, test, args.steps, args.seed, args.batch, args.lr, target=args.target,
+                      shift=args.shift)
             results[key] = {**got, "layouts_per_task": n, "test_per_task": args.test, "target": args.target,
-                            "steps": args.steps, "batch": args.batch, "lr": args.lr, "chance": round(chance, 3)}
+                            "steps": args.steps, "batch": args.batch, "lr": args.lr, "shift": args.shift,
+                            "chance": round(chance, 3)}
             print(json.dumps({key: results[key]}), flush=True)
             args.out.parent.mkdir(parents=True, exist_ok=True)
             args.out.write_text(json.dumps(results, indent=1) + "\n")
