@@ -47,6 +47,7 @@ def test_the_choice_of_an_answer_is_the_nearest_candidate_or_the_one_its_way_poi
 def test_every_reader_trains_and_scores_on_recorded_first_frames(bp, tmp_path, monkeypatch, capsys):
     out = tmp_path / "probe.json"
     args = ["binding_probe.py", "--layouts", "2", "--test", "2", "--steps", "2", "--batch", "4", "--frame-size", "32",
+            "--shift", "2",   # the raw-frame readers train on shifted frames
             "--readers", "set,fuse,film,keypoints,keypoints_film,policy,policy_nofilm", "--cache", str(tmp_path / "cache"),
             "--out", str(out)]
     monkeypatch.setenv("MUJOCO_GL", "egl")
@@ -56,6 +57,7 @@ def test_every_reader_trains_and_scores_on_recorded_first_frames(bp, tmp_path, m
     assert len(got) == 7
     for key, r in got.items():
         assert 0 <= r["choice"] <= 1 and len(r["per_task"]) == 6 and r["layouts_per_task"] == 2, key
+        assert key.endswith("-shift2") and r["shift"] == 2, key
     z = np.load(tmp_path / "cache" / "open_drawer-0-2.npz")
     assert z["frames"].shape == (2, 2, 96, 96, 3) and z["tcp"].shape == (2, 1 + len(bp.HINDSIGHT), 2)
     assert all("drawer" in t for t in z["text"]) and set(z["named"]) <= {0, 1}
