@@ -243,11 +243,17 @@ class CondFiLM(nn.Module):
         return cond + frame * (cond * gamma[:, None] + beta[:, None])
 
 
+def text_rows(raw: torch.Tensor) -> torch.Tensor:
+    """Phi_t as the loader built it [B, N_c, D_c] -> which rows are the instruction's [B, N_c]: those of the last
+    source channel."""
+    return raw[..., -1] > 0.5
+
+
 def instruction_vector(raw: torch.Tensor, mask: torch.Tensor, text: tuple[int, int]):
     """Phi_t as the loader built it [B, N_c, D_c] -> (which rows are text [B, N_c]: those of the last source
     channel, the instruction vector [B, hi - lo]: the mean of its text tokens' channels [lo, hi), MiniLM's
     sentence pooling)."""
-    is_text = raw[..., -1] > 0.5
+    is_text = text_rows(raw)
     m = (mask & is_text)[..., None].to(raw.dtype)
     return is_text, (raw[..., text[0]:text[1]] * m).sum(1) / m.sum(1).clamp(min=1)
 
@@ -369,7 +375,7 @@ class Encoders(nn.Module):
         as `condition` returns it. bench/binding_probe.py --policy scores the way it points on new layouts."""
         if self.cond_aux is None:
             raise ValueError("this model has no condition regression head (arch.cond_aux = 0)")
-        pick = mask & (given[..., -1] > 0.5)
+        pick = mask & text_rows(given)
         pick = torch.where(pick.any(1, keepdim=True), pick, mask)[..., None].to(out.dtype)
         pooled = (out * pick).sum(1) / pick.sum(1).clamp(min=1)
         return self.cond_aux(pooled).view(len(out), self.chunk, self.action_dim)

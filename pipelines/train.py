@@ -71,6 +71,12 @@ def mixture_spec(cfg: TrainConfig, data: list[dict] | None = None) -> MixtureSpe
                                    shift=cfg.frame_shift if cfg.frame_rows else 0)
 
 
+def data_paths(cfg: TrainConfig) -> list[str]:
+    """Every dataset folder of the mixture, each once (a `starts` entry lists its datasets beside their whole entry)."""
+    return list(dict.fromkeys(p for entry in cfg.data
+                              for p in ([entry["path"]] if isinstance(entry["path"], str) else entry["path"])))
+
+
 def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     decay, plain = [], []
     for name, p in model.named_parameters():
@@ -188,9 +194,7 @@ class Trainer:
         if cfg.keyframe_weight > 0 or cfg.start_weight > 0:
             from pipelines.keyframes import keyframe_weights, start_weights
 
-            # each dataset once, though a `starts` entry lists it beside its whole entry
-            paths = list(dict.fromkeys(p for entry in cfg.data
-                                       for p in ([entry["path"]] if isinstance(entry["path"], str) else entry["path"])))
+            paths = data_paths(cfg)
             try:
                 if cfg.keyframe_weight > 0:
                     self.keyframes, self.keyframe_summary = keyframe_weights(paths, cfg.keyframe_weight)
@@ -427,10 +431,7 @@ class Trainer:
     def _write_run_json(self) -> None:
         from dustdata.shards.files import sha256_file
 
-        manifests = {}
-        for entry in self.cfg.data:
-            for p in ([entry["path"]] if isinstance(entry["path"], str) else entry["path"]):
-                manifests[str(p)] = sha256_file(Path(p) / "manifest.json")
+        manifests = {str(p): sha256_file(Path(p) / "manifest.json") for p in data_paths(self.cfg)}
         run = {"config": self.cfg.to_dict(), "manifests_sha256": manifests, "mixture": self.spec.fingerprint,
                "model": self.cfg.model, "model_config": self.model_cfg.to_dict(),
                "parameters": parameter_count(self.model), "world_size": self.world,
