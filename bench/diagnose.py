@@ -170,6 +170,18 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
                                                                                  "action_frame": "relative",
                                                                                  "starts": STARTS4,
                                                                                  "arch": {**FUSE2, "cond_aux": 10.0}}),
+            # ... with the regression counting only the first 4 steps of an episode (`arch.cond_aux_starts = 4`): the
+            # decisions, as bench/binding_probe.py's readers are trained (on first frames only). Its head chose in 59%
+            # of new layouts, the same condition path trained as a probe on first frames alone in 83% (note 62); the
+            # later samples' chunks follow from the state the head does not see
+            "film_patches_fuse2_demos400_steps4500_starts4_rel_aux10_auxstarts4": (
+                "tiny", {**PATCHES400, "frame_film": True, "action_frame": "relative", "starts": STARTS4,
+                         "arch": {**FUSE2, "cond_aux": 10.0, "cond_aux_starts": 4}}),
+            # ... film_patches_..._rel_aux10 without the FiLM of the cells: as a probe on first frames, the policy's
+            # condition path chose in 91% of new layouts without it, 83% with it (note 62)
+            "patches_fuse2_demos400_steps4500_starts4_rel_aux10": ("tiny", {**PATCHES400, "action_frame": "relative",
+                                                                            "starts": STARTS4,
+                                                                            "arch": {**FUSE2, "cond_aux": 10.0}}),
             # ... trained on each episode's first 8 steps only (every sample a decision sample: ~96k in 3000 steps),
             # measured by its choice alone (stage `choice`): can this policy learn the choice at all, given the samples?
             "film_patches_fuse2_demos400_starts8_only": ("tiny", {**PATCHES400, "steps": 3000, "frame_film": True,
@@ -279,6 +291,8 @@ def frames_label(variant: str) -> str:
     label += ", cells FiLM'd by the instruction" if change.get("frame_film") and change.get("frames") == "patches" else ""
     label += f", chunk regressed from the condition x{change['arch']['cond_aux']:g}" \
         if change.get("arch", {}).get("cond_aux") else ""
+    label += f" (on the first {change['arch']['cond_aux_starts']} steps)" \
+        if change.get("arch", {}).get("cond_aux_starts") else ""
     label += f", first {change.get('start_steps', 4)} steps x{change['start_weight']:g}" if change.get("start_weight") else ""
     label += f", instruction dropout {change['instruction_dropout']:g}" if change.get("instruction_dropout") else ""
     label += ", relative chunks" if change.get("action_frame") == "relative" else ""

@@ -46,6 +46,10 @@ class DustConfig:
     # after the condition encoder, its query and FiLM; no state): a direct gradient to the reader of the frames and
     # the instruction, which the flow loss reaches only through the head (0: none; encoders.Encoders.condition)
     cond_aux: float = 0.0
+    # > 0: that regression counts only each episode's first cond_aux_starts samples (the batch's `t` below it): the
+    # decisions, where the instruction and the frames say which way to set off; later samples' chunks follow mostly
+    # from the state, which the regression does not see (0: every sample)
+    cond_aux_starts: int = 0
     # which encoder: "keypoints" (the conv stack and spatial softmax) or "patches" (ViT's patch embedding of the raw
     # frame: sqrt(keypoints) x sqrt(keypoints) cells, each area-averaged to patch_pool x patch_pool pixels)
     frame_encoder: str = "keypoints"
@@ -84,6 +88,9 @@ class DustConfig:
     def __post_init__(self):
         if self.width % self.heads:
             raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
+        if self.cond_aux_starts < 0 or (self.cond_aux_starts and self.cond_aux <= 0):
+            raise ValueError(f"cond_aux_starts={self.cond_aux_starts}: a number of first steps >= 0, and > 0 only with "
+                             f"cond_aux > 0 (the regression it restricts)")
         self.grid  # noqa: B018 (validates)
 
     def to_dict(self) -> dict:

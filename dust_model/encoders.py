@@ -323,6 +323,7 @@ class Encoders(nn.Module):
             self.cond_aux = nn.Sequential(nn.Linear(cfg.cond_out, 256), nn.GELU(), nn.Linear(256, 256), nn.GELU(),
                                           nn.Linear(256, cfg.chunk * cfg.action_dim))
         self.cond_aux_weight, self.chunk, self.action_dim = cfg.cond_aux, cfg.chunk, cfg.action_dim
+        self.cond_aux_starts = cfg.cond_aux_starts
         self._cond_aux = None
         self.state = CategorySpecificMLP(n, cfg.state_dim, cfg.hidden, w)
         self.action = ActionEncoder(cfg)
@@ -366,6 +367,10 @@ class Encoders(nn.Module):
         if self.cond_aux is not None and self.training and "action" in batch:
             pred = self.cond_regression(batch["cond"], mask, out)
             mk = batch["action_mask"].to(pred.dtype)
+            if self.cond_aux_starts:
+                if "t" not in batch:
+                    raise ValueError("cond_aux_starts: the batch needs `t` (each sample's control step in its episode)")
+                mk = mk * (batch["t"] < self.cond_aux_starts).to(pred.dtype)[:, None, None]
             self._cond_aux = ((pred - batch["action"]) ** 2 * mk).sum() / mk.sum().clamp(min=1)
         return out
 

@@ -832,7 +832,7 @@ class MixtureStream(IterableDataset):
                "action": np.zeros((b, spec.k, spec.action_dim), np.float32),
                "action_mask": np.zeros((b, spec.k, spec.action_dim), bool),
                "future": np.zeros((b, n_v, d_v), np.float32), "future_mask": np.zeros(b, bool),
-               "embodiment": np.zeros(b, np.int64)}
+               "embodiment": np.zeros(b, np.int64), "t": np.zeros(b, np.int64)}
         keys = [""] * b
         scene = np.zeros((b, lay.tokens, lay.dim), np.float32) if lay.scene is not None else None
         vlm = [None] * b if lay.vlm is not None else None
@@ -853,6 +853,7 @@ class MixtureStream(IterableDataset):
             text_mask[where] = part.text_mask[part.text_row[rows]]
             for name in ("state", "state_mask", "action", "action_mask", "embodiment"):
                 out[name][where] = getattr(part, name)[rows]
+            out["t"][where] = part.t[rows]   # the control step within its episode
             out["future"][where] = part.target[part.future[rows]]
             out["future_mask"][where] = True
             for w, r in zip(where, rows):

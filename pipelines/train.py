@@ -280,7 +280,7 @@ class Trainer:
         film_keys += ("cond_query_sources",) if fresh_query else ()
         # and the condition's auxiliary regression head: a training-time head, fresh here or dropped from the source
         fresh_aux = theirs["cond_aux"] == 0 and mine["cond_aux"] > 0
-        film_keys += ("cond_aux",)
+        film_keys += ("cond_aux", "cond_aux_starts")
         # and the frame tokens' positions (a video-pretrained head without them learns them in finetuning)
         fresh_pos = theirs["cond_pos_cameras"] == 0 and mine["cond_pos_cameras"] > 0
         pos_keys = ("cond_pos_cameras",) if fresh_pos else ()

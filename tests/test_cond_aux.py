@@ -57,6 +57,25 @@ def test_the_aux_loss_is_the_chunk_regressed_from_the_mean_text_token_and_is_add
         plain.enc.cond_regression(batch["cond"], batch["cond_mask"], out)
 
 
+def test_cond_aux_starts_counts_only_the_first_steps_of_an_episode():
+    cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_aux=1.0, cond_aux_starts=4)
+    torch.manual_seed(0)
+    model = build_model("dust", cfg)
+    batch = batch_of(cfg)
+    batch["t"] = torch.full((len(batch["cond"]),), 9)
+    batch["t"][0] = 2   # the first sample is a decision, the others are not
+    out = model.enc.condition(batch)
+    pred = model.enc.cond_regression(batch["cond"], batch["cond_mask"], out)
+    mk = batch["action_mask"].clone()
+    mk[1:] = False
+    torch.testing.assert_close(model.enc._cond_aux, masked_mse(pred, batch["action"], mk))
+    model.enc.with_aux(torch.zeros(()), {})
+    with pytest.raises(ValueError, match="needs `t`"):
+        model.enc.condition({k: v for k, v in batch.items() if k != "t"})
+    with pytest.raises(ValueError, match="only with cond_aux > 0"):
+        preset("tiny", cond_aux_starts=4)
+
+
 def test_its_gradient_reaches_the_condition_encoder_at_the_first_step():
     """The flow loss reaches Phi_t only once the AdaLN-Zero gates open (step 2); the regression does at once."""
     base = dict(vision_dim=8, cond_dim=8 + 10 + 3, cond_layers=1)
@@ -72,11 +91,11 @@ def test_its_gradient_reaches_the_condition_encoder_at_the_first_step():
 def test_a_run_with_it_acts_and_init_from_starts_or_drops_its_head(data, tmp_path):
     base = {"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}]}
     Trainer(load(base={**base, "out": str(tmp_path / "plain")})).fit()
-    Trainer(load(base={**base, "out": str(tmp_path / "with"), "arch": {"cond_aux": 0.5}})).fit()
+    Trainer(load(base={**base, "out": str(tmp_path / "with"), "arch": {"cond_aux": 0.5, "cond_aux_starts": 6}})).fit()
     rows = [line for line in (tmp_path / "with" / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and all('"loss_cond_bc"' in r for r in rows)
     policy = Policy.load(tmp_path / "with")
-    assert policy.cfg.cond_aux == 0.5
+    assert policy.cfg.cond_aux == 0.5 and policy.cfg.cond_aux_starts == 6   # the loader's batches carry `t`
     acts_on_a_sample(policy, data)
     # from a run without it: every weight that run has, the head fresh
     t = Trainer(load(base={**base, "out": str(tmp_path / "ft"), "arch": {"cond_aux": 0.5},
