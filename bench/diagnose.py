@@ -182,6 +182,10 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "patches_fuse2_demos400_steps4500_starts4_rel_aux10": ("tiny", {**PATCHES400, "action_frame": "relative",
                                                                             "starts": STARTS4,
                                                                             "arch": {**FUSE2, "cond_aux": 10.0}}),
+            # ... film_patches_..._rel_aux10_auxstarts4 without the FiLM (the same probe evidence)
+            "patches_fuse2_demos400_steps4500_starts4_rel_aux10_auxstarts4": (
+                "tiny", {**PATCHES400, "action_frame": "relative", "starts": STARTS4,
+                         "arch": {**FUSE2, "cond_aux": 10.0, "cond_aux_starts": 4}}),
             # ... trained on each episode's first 8 steps only (every sample a decision sample: ~96k in 3000 steps),
             # measured by its choice alone (stage `choice`): can this policy learn the choice at all, given the samples?
             "film_patches_fuse2_demos400_starts8_only": ("tiny", {**PATCHES400, "steps": 3000, "frame_film": True,
