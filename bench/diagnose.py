@@ -1028,6 +1028,17 @@ def report(out: Path, args, seeds: list[int]) -> str:
                          + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} | "
                          f"{vs} | {mse} | {rolled} | {wall} |")
         lines.append("")
+        # the issue's 0.8x target: each 400-demo, 4500-step run against the privileged ceiling of the same head,
+        # data, steps and fusion (section 10's roles row)
+        ref = out / "eval" / run_dir(out, "dust", "privileged", 0, "roles_fuse2_demos400_steps4500").name / "results.json"
+        if ref.exists():
+            ceiling = json.loads(ref.read_text())["settings"][0]["overall"]["rate"]
+            for v, row in changes.items():
+                if VARIANTS[v][1].get("demos") == 400 and VARIANTS[v][1].get("steps") == 4500 and ceiling > 0:
+                    lines.append(f"- {v}: vision / privileged (roles_fuse2_demos400_steps4500, "
+                                 f"{100 * ceiling:.0f}%) overall success = {row['overall']['rate'] / ceiling:.2f} "
+                                 "(target >= 0.8)")
+            lines.append("")
     hz = {(cond, h): json.loads(res.read_text())["settings"][0] for cond in CONDITIONS for h in HORIZONS
           if (res := out / "eval" / run_dir(out, "dust", cond, 0).name / f"h{h}" / "results.json").exists()}
     if hz:
