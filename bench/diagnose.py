@@ -177,6 +177,13 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "film_patches_fuse2_demos400_steps4500_starts4_rel_aux10_auxstarts4": (
                 "tiny", {**PATCHES400, "frame_film": True, "action_frame": "relative", "starts": STARTS4,
                          "arch": {**FUSE2, "cond_aux": 10.0, "cond_aux_starts": 4}}),
+            # ... with each cell area-averaged to 12 x 12 pixels instead of 6 x 6 (`patch_pool = 12`: the frame read
+            # at 48 x 48 instead of 24 x 24, the same 16 tokens per camera): with the choice learned (note 63), the
+            # vision run presses the right button in 2 of 10 and picks nothing, where exact positions do both
+            # (note 64); a cube is ~2 pixels wide at 24 x 24
+            "film_patches_p12_fuse2_demos400_steps4500_starts4_rel_aux10_auxstarts4": (
+                "tiny", {**PATCHES400, "patch_pool": 12, "frame_film": True, "action_frame": "relative",
+                         "starts": STARTS4, "arch": {**FUSE2, "cond_aux": 10.0, "cond_aux_starts": 4}}),
             # ... film_patches_..._rel_aux10 without the FiLM of the cells: as a probe on first frames, the policy's
             # condition path chose in 91% of new layouts without it, 83% with it (note 62)
             "patches_fuse2_demos400_steps4500_starts4_rel_aux10": ("tiny", {**PATCHES400, "action_frame": "relative",
@@ -293,6 +300,8 @@ def frames_label(variant: str) -> str:
     label += ", FiLM'd by the instruction" if change.get("cond_film") else ""
     label += ", read by the instruction's query" if change.get("cond_query") else ""
     label += ", cells FiLM'd by the instruction" if change.get("frame_film") and change.get("frames") == "patches" else ""
+    label += f", cells pooled to {change['patch_pool']} x {change['patch_pool']} pixels" \
+        if change.get("frames") == "patches" and change.get("patch_pool", 6) != 6 else ""
     label += f", chunk regressed from the condition x{change['arch']['cond_aux']:g}" \
         if change.get("arch", {}).get("cond_aux") else ""
     label += f" (on the first {change['arch']['cond_aux_starts']} steps)" \
