@@ -16,6 +16,7 @@ from torch import nn
 from dust_model.blocks import POS_FEATURES, CategorySpecificLinear, CategorySpecificMLP, CondEncoder, \
     TimestepEmbedder, sincos_1d, sincos_2d, timestep_features
 from dust_model.config import DustConfig
+from dust_model.flow import masked_mse
 
 
 class ActionEncoder(nn.Module):
@@ -366,12 +367,12 @@ class Encoders(nn.Module):
         out = out if self.cond_query is None else self.cond_query(given, mask, out)
         if self.cond_aux is not None and self.training and "action" in batch:
             pred = self.cond_regression(batch["cond"], mask, out)
-            mk = batch["action_mask"].to(pred.dtype)
+            mk = batch["action_mask"]
             if self.cond_aux_starts:
                 if "t" not in batch:
                     raise ValueError("cond_aux_starts: the batch needs `t` (each sample's control step in its episode)")
-                mk = mk * (batch["t"] < self.cond_aux_starts).to(pred.dtype)[:, None, None]
-            self._cond_aux = ((pred - batch["action"]) ** 2 * mk).sum() / mk.sum().clamp(min=1)
+                mk = mk & (batch["t"] < self.cond_aux_starts)[:, None, None]
+            self._cond_aux = masked_mse(pred, batch["action"], mk)
         return out
 
     def cond_regression(self, given: torch.Tensor, mask: torch.Tensor, out: torch.Tensor) -> torch.Tensor:

@@ -278,6 +278,8 @@ def test_a_starts_entry_draws_each_episodes_first_steps_with_their_own_pairs(dat
     got = take(starts, 6, batch_size=9)
     keys = [k for b in got for k in b["keys"]]
     assert {int(k.rsplit("_", 1)[1]) for k in keys} == {0, 1, 2}
+    # each batch carries each sample's step in its episode (what arch.cond_aux_starts reads)
+    assert all(b["t"].tolist() == [int(k.rsplit("_", 1)[1]) for k in b["keys"]] for b in got)
     assert len(set(keys)) == 18 and Counter(keys).most_common(1)[0][1] == 3   # 54 draws: 3 passes of 18
     # each drawn sample is the sample the whole stream gives under its key (its state, frames and future)
     by_key = {}
