@@ -193,6 +193,21 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "patches_fuse2_demos400_steps4500_starts4_rel_aux10_auxstarts4": (
                 "tiny", {**PATCHES400, "action_frame": "relative", "starts": STARTS4,
                          "arch": {**FUSE2, "cond_aux": 10.0, "cond_aux_starts": 4}}),
+            # ... patches_..._auxstarts4 with twice the steps (9000, the cosine schedule over them): the `starts`
+            # entry takes half of every batch, so the later samples, where execution is learned, get half the
+            # privileged ceiling's 4500 x 32; with the choice learned (notes 63, 65) the failures are execution
+            # (note 67: over the named button at < 2 cm and not pressing, a grasped cube carried nowhere)
+            "patches_fuse2_demos400_steps9000_starts4_rel_aux10_auxstarts4": (
+                "tiny", {**PATCHES400, "steps": 9000, "action_frame": "relative", "starts": STARTS4,
+                         "arch": {**FUSE2, "cond_aux": 10.0, "cond_aux_starts": 4}}),
+            # ... patches_..._auxstarts4 with the actions of each episode's last 3 control steps out of the chunks
+            # (`action_trim_end = 3`): the recorder logs 3 steps after success, where the expert already leaves (a
+            # press's last two actions go back up to 6-10 cm). From the press's bottom the chunks say "down to 4 cm,
+            # then up", from states that look the same before and after the press; the privileged ceiling tells them
+            # apart by the button's joint, a vision policy by a 7 mm travel of the cap (note 67)
+            "patches_fuse2_demos400_steps4500_starts4_rel_aux10_auxstarts4_trim3": (
+                "tiny", {**PATCHES400, "action_frame": "relative", "starts": STARTS4, "action_trim_end": 3,
+                         "arch": {**FUSE2, "cond_aux": 10.0, "cond_aux_starts": 4}}),
             # ... trained on each episode's first 8 steps only (every sample a decision sample: ~96k in 3000 steps),
             # measured by its choice alone (stage `choice`): can this policy learn the choice at all, given the samples?
             "film_patches_fuse2_demos400_starts8_only": ("tiny", {**PATCHES400, "steps": 3000, "frame_film": True,
@@ -309,6 +324,8 @@ def frames_label(variant: str) -> str:
     label += f", first {change.get('start_steps', 4)} steps x{change['start_weight']:g}" if change.get("start_weight") else ""
     label += f", instruction dropout {change['instruction_dropout']:g}" if change.get("instruction_dropout") else ""
     label += ", relative chunks" if change.get("action_frame") == "relative" else ""
+    label += f", each episode's last {change['action_trim_end']} steps' actions masked" \
+        if change.get("action_trim_end") else ""
     if change.get("starts"):
         st = change["starts"]
         label += (f", only the first {st['steps']} steps" if st.get("only") else
@@ -1037,13 +1054,13 @@ def report(out: Path, args, seeds: list[int]) -> str:
                          + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} | "
                          f"{vs} | {mse} | {rolled} | {wall} |")
         lines.append("")
-        # the issue's 0.8x target: each 400-demo, 4500-step run against the privileged ceiling of the same head,
+        # the issue's 0.8x target: each 400-demo run (4500 or 9000 steps) against the privileged ceiling of the same head,
         # data, steps and fusion (section 10's roles row)
         ref = out / "eval" / run_dir(out, "dust", "privileged", 0, "roles_fuse2_demos400_steps4500").name / "results.json"
         if ref.exists():
             ceiling = json.loads(ref.read_text())["settings"][0]["overall"]["rate"]
             for v, row in changes.items():
-                if VARIANTS[v][1].get("demos") == 400 and VARIANTS[v][1].get("steps") == 4500 and ceiling > 0:
+                if VARIANTS[v][1].get("demos") == 400 and VARIANTS[v][1].get("steps") in (4500, 9000) and ceiling > 0:
                     lines.append(f"- {v}: vision / privileged (roles_fuse2_demos400_steps4500, "
                                  f"{100 * ceiling:.0f}%) overall success = {row['overall']['rate'] / ceiling:.2f} "
                                  "(target >= 0.8)")

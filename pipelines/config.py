@@ -45,6 +45,8 @@ class TrainConfig:
     max_action_dim: int = 0
     vision_grid: int = 4
     action_frame: str = "absolute"                 # "relative": chunk rows minus the state s_t (paired dims)
+    action_trim_end: int = 0                       # mask the actions of each episode's last n control steps out of
+                                                   # the chunks: a recording's tail after the task is done (0: none)
     max_text_tokens: int = 16
     cameras: list = field(default_factory=list)    # condition cameras; empty: all
     condition: str = "embedded"                    # embedded | live | privileged | vlm | vlm_live

@@ -141,6 +141,8 @@ class MixtureSpec:
     embedder: dict = field(default_factory=dict)  # provenance of the vision tower and the text model
     vlm: dict | None = None                       # provenance of the VLM condition (vlm, vlm_live), with `tokens`
     shift: int = 0                                # learned frame encoder: random shift augmentation (pixels)
+    trim_end: int = 0                             # the actions of each episode's last trim_end control steps are
+                                                  # masked out of every chunk (a recording's tail after the task)
 
     @classmethod
     def from_config(cls, entries: list[dict], *, k: int | None = None, vision_grid: int = EMBEDDED_GRID,
@@ -148,7 +150,7 @@ class MixtureSpec:
                     vision: str | None = None, max_state_dim: int = 0, max_action_dim: int = 0,
                     vlm: str | None = None, vlm_layer: int | None = None, trust_remote_code: bool = False,
                     action_frame: str = "absolute", pixels: tuple[int, int] | None = None,
-                    shift: int = 0) -> "MixtureSpec":
+                    shift: int = 0, trim_end: int = 0) -> "MixtureSpec":
         """entries: [{"path": dir or [dirs], "weight": w (default 1), "shards": [urls] (optional),
         "starts": n (optional)}, ...].
 
@@ -170,6 +172,10 @@ class MixtureSpec:
         pixels: (size, keypoints) for a frame encoder trained with the head (`embedded` or `live`): the layout
         cameras' frames enter the batch as `pixels` instead of their frozen tokens entering the condition;
         shift: its random-shift augmentation in pixels (0: none).
+        trim_end: the actions of each episode's last `trim_end` control steps leave every chunk's target (masked,
+        as the padding past an episode's end is); their samples still train the world model. What a recorder logs
+        after the task is done (DustBench: 3 steps after success, the arm already leaving) is behaviour from states
+        that look like the last ones before it, which an evaluation that stops at success never asks for.
         """
         if condition not in CONDITIONS:
             raise LoaderError(f"condition must be one of {', '.join(CONDITIONS)}, got {condition!r}")
@@ -184,6 +190,8 @@ class MixtureSpec:
                               f"got {condition!r}")
         if shift < 0 or (shift and pixels is None):
             raise LoaderError(f"frame_shift={shift}: a shift >= 0, and only with a learned frame encoder")
+        if isinstance(trim_end, bool) or not isinstance(trim_end, int) or trim_end < 0:
+            raise LoaderError(f"action_trim_end={trim_end!r}: a whole number of control steps >= 0 (0: none)")
         sources = [_source(i, e, condition) for i, e in enumerate(entries)]
         datasets = [d for s in sources for d in s.datasets]
         k = _one_k(datasets, k)
@@ -207,7 +215,8 @@ class MixtureSpec:
             record, layout = _vlm_layout(datasets, condition, cameras, d_v, d_t, vision_grid, max_text_tokens, vlm,
                                          vlm_layer, trust_remote_code)
             normalizer = _normalizer(datasets, embodiments, action_frame)
-            return cls(sources, k, *dims, layout, normalizer, condition, vision, embedder, record)
+            return cls(sources, k, *dims, layout, normalizer, condition, vision, embedder, record,
+                       trim_end=trim_end)
         have = list(dict.fromkeys(c for d in datasets for c in d.cameras))
         scene = None
         if condition == "privileged":   # the scene tokens are the whole condition: no camera enters it
@@ -228,7 +237,8 @@ class MixtureSpec:
         except ValueError as exc:
             raise LoaderError(str(exc)) from None
         normalizer = _normalizer(datasets, embodiments, action_frame)
-        return cls(sources, k, *dims, layout, normalizer, condition, vision, embedder, shift=int(shift))
+        return cls(sources, k, *dims, layout, normalizer, condition, vision, embedder, shift=int(shift),
+                   trim_end=trim_end)
 
     @property
     def samples(self) -> int:
@@ -260,6 +270,8 @@ class MixtureSpec:
             desc["action_frame"] = "relative"   # only then, as for the VLM below
         if self.shift:
             desc["frame_shift"] = self.shift
+        if self.trim_end:
+            desc["trim_end"] = self.trim_end
         if self.vlm is not None:   # only then: the fingerprints of runs without a VLM stay what they were
             from dustdata.embed.vlm import match_key
 
@@ -644,7 +656,12 @@ class _Reader:
                     raise _Corrupt(f"key {raws[rows[0]]['__key__']}: action is not [{k}, {emb.action_dim}] "
                                    f"with a mask [{k}] as {name} and k say")
                 action = np.stack(action)
-                out["action_mask"][rows, :, :emb.action_dim] = np.stack(mask).astype(bool)[:, :, None]
+                mask = np.stack(mask).astype(bool)
+                if self.spec.trim_end:   # no action target inside an episode's last trim_end control steps
+                    t = np.array([metas[r]["t"] for r in rows], np.int64)[:, None] + np.arange(k)
+                    end = np.array([metas[r]["episode_length"] for r in rows], np.int64)[:, None] - self.spec.trim_end
+                    mask &= t < end
+                out["action_mask"][rows, :, :emb.action_dim] = mask[:, :, None]
             state, action = self.spec.normalizer.normalize(name, np.stack(state).reshape(len(rows), -1), action)
             out["state"][rows, :emb.state_dim] = state
             out["state_mask"][rows, :emb.state_dim] = True

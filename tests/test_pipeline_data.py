@@ -302,6 +302,31 @@ def test_a_starts_entry_draws_each_episodes_first_steps_with_their_own_pairs(dat
             MixtureSpec.from_config([{"path": str(data.six), "starts": bad}])
 
 
+def test_action_trim_end_masks_each_episodes_last_steps_out_of_every_chunk(data):
+    whole = MixtureSpec.from_config([{"path": str(data.six)}], vision_grid=4)
+    trimmed = MixtureSpec.from_config([{"path": str(data.six)}], vision_grid=4, trim_end=3)
+    assert trimmed.fingerprint != whole.fingerprint and trimmed.samples == whole.samples
+    a, b = take(whole, 4, batch_size=15), take(trimmed, 4, batch_size=15)
+    assert all(x["keys"] == y["keys"] for x, y in zip(a, b))
+    k, length, checked = whole.k, 10, 0   # six episodes of 10 frames
+    for x, y in zip(a, b):
+        for i, t in enumerate(x["t"].tolist()):
+            keep = torch.tensor([t + j < length - 3 for j in range(k)])[:, None]
+            # the chunk rows inside the last 3 steps lose their target; the others, state, frames and future stay
+            assert torch.equal(y["action_mask"][i], x["action_mask"][i] & keep)
+            assert torch.equal(y["action"][i], x["action"][i]) and torch.equal(y["future"][i], x["future"][i])
+            checked += int(t >= length - 3 - k)
+    assert checked > 0   # samples whose chunk reaches into the tail were drawn
+    from pipelines.config import load
+    from pipelines.train import mixture_spec
+
+    cfg = load(base={"out": "x", "action_trim_end": 3, "data": [{"path": str(data.six)}], "vision_grid": 4})
+    assert mixture_spec(cfg).fingerprint == trimmed.fingerprint   # the run's config reaches the loader
+    for bad in (-1, 1.5, True):
+        with pytest.raises(LoaderError, match="action_trim_end"):
+            MixtureSpec.from_config([{"path": str(data.six)}], trim_end=bad)
+
+
 def test_ranks_read_disjoint_shards_within_a_pass(data, monkeypatch):
     spec = MixtureSpec.from_config([{"path": str(data.six)}], vision_grid=4)
     shard_of = {r["uid"]: r["shard"] for r in read_episodes(data.six)}
