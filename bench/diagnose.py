@@ -208,6 +208,13 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "patches_fuse2_demos400_steps4500_starts4_rel_aux10_auxstarts4_trim3": (
                 "tiny", {**PATCHES400, "action_frame": "relative", "starts": STARTS4, "action_trim_end": 3,
                          "arch": {**FUSE2, "cond_aux": 10.0, "cond_aux_starts": 4}}),
+            # ... patches_..._auxstarts4 with the regression weighted by each sample's keyframe weight squared
+            # (`cond_aux_keyframes = 2`) in place of the first 4 steps only: the pick tasks' samples after the grasp
+            # are 1.5-3.5x the mean keyframe weight (where the carried cube goes, a second choice), the drawers'
+            # and the press's after their first steps 0.1-0.6x (note 67). Defined, not yet run
+            "patches_fuse2_demos400_steps4500_starts4_rel_aux10_kf2": (
+                "tiny", {**PATCHES400, "action_frame": "relative", "starts": STARTS4, "cond_aux_keyframes": 2.0,
+                         "arch": {**FUSE2, "cond_aux": 10.0}}),
             # ... trained on each episode's first 8 steps only (every sample a decision sample: ~96k in 3000 steps),
             # measured by its choice alone (stage `choice`): can this policy learn the choice at all, given the samples?
             "film_patches_fuse2_demos400_starts8_only": ("tiny", {**PATCHES400, "steps": 3000, "frame_film": True,
@@ -321,6 +328,7 @@ def frames_label(variant: str) -> str:
         if change.get("arch", {}).get("cond_aux") else ""
     label += f" (on the first {change['arch']['cond_aux_starts']} steps)" \
         if change.get("arch", {}).get("cond_aux_starts") else ""
+    label += f" (weighted by keyframe weight ^ {change['cond_aux_keyframes']:g})" if change.get("cond_aux_keyframes") else ""
     label += f", first {change.get('start_steps', 4)} steps x{change['start_weight']:g}" if change.get("start_weight") else ""
     label += f", instruction dropout {change['instruction_dropout']:g}" if change.get("instruction_dropout") else ""
     label += ", relative chunks" if change.get("action_frame") == "relative" else ""

@@ -372,7 +372,8 @@ class Encoders(nn.Module):
                 if "t" not in batch:
                     raise ValueError("cond_aux_starts: the batch needs `t` (each sample's control step in its episode)")
                 mk = mk & (batch["t"] < self.cond_aux_starts)[:, None, None]
-            self._cond_aux = masked_mse(pred, batch["action"], mk)
+            # the trainer's per-sample weights (cond_aux_keyframes), if any
+            self._cond_aux = masked_mse(pred, batch["action"], mk, batch.get("cond_weight"))
         return out
 
     def cond_regression(self, given: torch.Tensor, mask: torch.Tensor, out: torch.Tensor) -> torch.Tensor:

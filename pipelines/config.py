@@ -67,6 +67,9 @@ class TrainConfig:
     cond_positions: bool = False                   # give the condition's frame tokens their grid cell's position
     keyframe_weight: float = 0.0                   # weight the action loss by what the state leaves unexplained,
                                                    # to this power (pipelines/keyframes.py; 0: uniform)
+    cond_aux_keyframes: float = 0.0                # weight arch.cond_aux's regression of each sample by its keyframe
+                                                   # weight to this power (pipelines/keyframes.py; 0: uniform): the
+                                                   # decisions wherever in an episode they fall (after a grasp too)
     start_weight: float = 0.0                      # weight the action loss of each episode's first start_steps
                                                    # samples by this, normalized to mean 1 (0: uniform): where the
                                                    # choice is made, before the arm's motion shows it
@@ -117,6 +120,10 @@ class TrainConfig:
                    f"instruction_dropout is a fraction of the samples in [0, 1), got {self.instruction_dropout}"),
                   (self.start_weight >= 0 and self.start_steps >= 1,
                    f"start_weight must be >= 0 and start_steps >= 1, got {self.start_weight} and {self.start_steps}"),
+                  (self.cond_aux_keyframes >= 0 and (self.cond_aux_keyframes == 0
+                                                     or float(self.arch.get("cond_aux", 0)) > 0),
+                   f"cond_aux_keyframes={self.cond_aux_keyframes}: a power >= 0, and > 0 only with arch.cond_aux > 0 "
+                   f"(the regression it weights)"),
                   (0 <= self.state_dropout < 1,
                    f"state_dropout is a fraction of the samples in [0, 1), got {self.state_dropout}"),
                   (self.frames in ("frozen", "learned", "patches"),

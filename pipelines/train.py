@@ -207,6 +207,15 @@ class Trainer:
                     self.keyframes, self.keyframe_summary = start, {**(self.keyframe_summary or {}), **summary}
             except ValueError as exc:
                 raise ConfigError(str(exc)) from None
+        self.cond_keyframes = None
+        if cfg.cond_aux_keyframes > 0:   # arch.cond_aux's per-sample weights: the state's unexplained share
+            from pipelines.keyframes import keyframe_weights
+
+            try:
+                self.cond_keyframes, summary = keyframe_weights(data_paths(cfg), cfg.cond_aux_keyframes)
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from None
+            self.keyframe_summary = {**(self.keyframe_summary or {}), "cond_aux": summary}
         if self.world > 1:
             self.loss_module = torch.nn.parallel.DistributedDataParallel(
                 self.loss_module, device_ids=[self.device.index] if self.device.type == "cuda" else None)
@@ -321,6 +330,9 @@ class Trainer:
         batch = {k: (v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in raw.items()}
         if self.keyframes is not None:   # each sample's action-loss weight (pipelines/keyframes.py)
             batch["weight"] = torch.tensor([self.keyframes.get(k, 1.0) for k in batch["keys"]], device=self.device)
+        if self.cond_keyframes is not None:   # arch.cond_aux's per-sample weights (cond_aux_keyframes)
+            batch["cond_weight"] = torch.tensor([self.cond_keyframes.get(k, 1.0) for k in batch["keys"]],
+                                                device=self.device)
         if self.cfg.instruction_dropout > 0:   # these samples train the unconditional policy guidance contrasts with
             drop = torch.rand(batch["cond_mask"].shape[0], generator=self.generator, device=self.device)
             text = batch["cond"][..., self.instruction_channel] > 0.5

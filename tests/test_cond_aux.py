@@ -76,6 +76,38 @@ def test_cond_aux_starts_counts_only_the_first_steps_of_an_episode():
         preset("tiny", cond_aux_starts=4)
 
 
+def test_cond_aux_keyframes_weights_each_samples_regression(data, tmp_path):
+    cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_aux=1.0)
+    torch.manual_seed(0)
+    model = build_model("dust", cfg)
+    batch = batch_of(cfg)
+    batch["cond_weight"] = torch.zeros(len(batch["cond"]))   # the trainer's keyframe weights: only the first counts
+    batch["cond_weight"][0] = 3.0
+    out = model.enc.condition(batch)
+    pred = model.enc.cond_regression(batch["cond"], batch["cond_mask"], out)
+    mk = batch["action_mask"].clone()
+    mk[1:] = False
+    torch.testing.assert_close(model.enc._cond_aux, masked_mse(pred, batch["action"], mk))
+    model.enc.with_aux(torch.zeros(()), {})
+    # the trainer computes them from the mixture (pipelines/keyframes.py) and puts them in every batch
+    base = {"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}]}
+    t = Trainer(load(base={**base, "out": str(tmp_path / "kf"), "arch": {"cond_aux": 0.5}, "cond_aux_keyframes": 1.0}))
+    from pipelines.keyframes import keyframe_weights
+
+    want, _ = keyframe_weights([str(data)], 1.0)
+    assert t.cond_keyframes == want and t.keyframes is None   # the flow loss stays unweighted
+    got, _ = t._batch(iter(t.loader))
+    assert got["cond_weight"].tolist() == pytest.approx([want[k] for k in got["keys"]])
+    t.fit()
+    import json
+
+    assert json.loads((tmp_path / "kf" / "run.json").read_text())["keyframes"]["cond_aux"]["power"] == 1.0
+    from pipelines.config import ConfigError
+
+    with pytest.raises(ConfigError, match="only with arch.cond_aux > 0"):
+        load(base={**base, "out": "x", "cond_aux_keyframes": 1.0})
+
+
 def test_its_gradient_reaches_the_condition_encoder_at_the_first_step():
     """The flow loss reaches Phi_t only once the AdaLN-Zero gates open (step 2); the regression does at once."""
     base = dict(vision_dim=8, cond_dim=8 + 10 + 3, cond_layers=1)
