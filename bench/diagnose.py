@@ -208,13 +208,13 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "patches_fuse2_demos400_steps4500_starts4_rel_aux10_auxstarts4_trim3": (
                 "tiny", {**PATCHES400, "action_frame": "relative", "starts": STARTS4, "action_trim_end": 3,
                          "arch": {**FUSE2, "cond_aux": 10.0, "cond_aux_starts": 4}}),
-            # ... patches_..._auxstarts4 with the regression weighted by each sample's keyframe weight squared
+            # ... patches_..._trim3 with the regression weighted by each sample's keyframe weight squared
             # (`cond_aux_keyframes = 2`) in place of the first 4 steps only: the pick tasks' samples after the grasp
             # are 1.5-3.5x the mean keyframe weight (where the carried cube goes, a second choice), the drawers'
-            # and the press's after their first steps 0.1-0.6x (note 67). Defined, not yet run
-            "patches_fuse2_demos400_steps4500_starts4_rel_aux10_kf2": (
-                "tiny", {**PATCHES400, "action_frame": "relative", "starts": STARTS4, "cond_aux_keyframes": 2.0,
-                         "arch": {**FUSE2, "cond_aux": 10.0}}),
+            # and the press's after their first steps 0.1-0.6x (note 67)
+            "patches_fuse2_demos400_steps4500_starts4_rel_aux10_trim3_kf2": (
+                "tiny", {**PATCHES400, "action_frame": "relative", "starts": STARTS4, "action_trim_end": 3,
+                         "cond_aux_keyframes": 2.0, "arch": {**FUSE2, "cond_aux": 10.0}}),
             # ... trained on each episode's first 8 steps only (every sample a decision sample: ~96k in 3000 steps),
             # measured by its choice alone (stage `choice`): can this policy learn the choice at all, given the samples?
             "film_patches_fuse2_demos400_starts8_only": ("tiny", {**PATCHES400, "steps": 3000, "frame_film": True,
