@@ -57,19 +57,27 @@ def test_the_aux_loss_is_the_chunk_regressed_from_the_mean_text_token_and_is_add
         plain.enc.cond_regression(batch["cond"], batch["cond_mask"], out)
 
 
-def test_cond_aux_starts_counts_only_the_first_steps_of_an_episode():
-    cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_aux=1.0, cond_aux_starts=4)
+def only_the_first_sample_counts(cfg, member: str, rest, first) -> tuple:
+    """A batch whose `member` is `first` for its first sample and `rest` for the others, which leaves only the
+    first counting in the regression: its loss must be the masked MSE of that sample's chunk alone."""
     torch.manual_seed(0)
     model = build_model("dust", cfg)
     batch = batch_of(cfg)
-    batch["t"] = torch.full((len(batch["cond"]),), 9)
-    batch["t"][0] = 2   # the first sample is a decision, the others are not
+    batch[member] = torch.full((len(batch["cond"]),), rest)
+    batch[member][0] = first
     out = model.enc.condition(batch)
     pred = model.enc.cond_regression(batch["cond"], batch["cond_mask"], out)
     mk = batch["action_mask"].clone()
     mk[1:] = False
     torch.testing.assert_close(model.enc._cond_aux, masked_mse(pred, batch["action"], mk))
     model.enc.with_aux(torch.zeros(()), {})
+    return model, batch
+
+
+def test_cond_aux_starts_counts_only_the_first_steps_of_an_episode():
+    cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_aux=1.0, cond_aux_starts=4)
+    # the first sample is a decision (step 2), the others are not (step 9)
+    model, batch = only_the_first_sample_counts(cfg, "t", 9, 2)
     with pytest.raises(ValueError, match="needs `t`"):
         model.enc.condition({k: v for k, v in batch.items() if k != "t"})
     with pytest.raises(ValueError, match="only with cond_aux > 0"):
@@ -77,18 +85,9 @@ def test_cond_aux_starts_counts_only_the_first_steps_of_an_episode():
 
 
 def test_cond_aux_keyframes_weights_each_samples_regression(data, tmp_path):
+    # the trainer's keyframe weights: 3 for the first sample, 0 for the others
     cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_aux=1.0)
-    torch.manual_seed(0)
-    model = build_model("dust", cfg)
-    batch = batch_of(cfg)
-    batch["cond_weight"] = torch.zeros(len(batch["cond"]))   # the trainer's keyframe weights: only the first counts
-    batch["cond_weight"][0] = 3.0
-    out = model.enc.condition(batch)
-    pred = model.enc.cond_regression(batch["cond"], batch["cond_mask"], out)
-    mk = batch["action_mask"].clone()
-    mk[1:] = False
-    torch.testing.assert_close(model.enc._cond_aux, masked_mse(pred, batch["action"], mk))
-    model.enc.with_aux(torch.zeros(()), {})
+    only_the_first_sample_counts(cfg, "cond_weight", 0.0, 3.0)
     # the trainer computes them from the mixture (pipelines/keyframes.py) and puts them in every batch
     base = {"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}]}
     t = Trainer(load(base={**base, "out": str(tmp_path / "kf"), "arch": {"cond_aux": 0.5}, "cond_aux_keyframes": 1.0}))
