@@ -1062,13 +1062,13 @@ def report(out: Path, args, seeds: list[int]) -> str:
                          + " | ".join(pct(row["categories"][c]) for c in CATEGORIES) + f" | {pct(row['overall'])} | "
                          f"{vs} | {mse} | {rolled} | {wall} |")
         lines.append("")
-        # the issue's 0.8x target: each 400-demo run (4500 or 9000 steps) against the privileged ceiling of the same head,
-        # data, steps and fusion (section 10's roles row)
+        # the issue's 0.8x target: each 400-demo run against the privileged ceiling of the same head, data and fusion
+        # at 4500 steps (section 10's roles row; the line names it)
         ref = out / "eval" / run_dir(out, "dust", "privileged", 0, "roles_fuse2_demos400_steps4500").name / "results.json"
         if ref.exists():
             ceiling = json.loads(ref.read_text())["settings"][0]["overall"]["rate"]
             for v, row in changes.items():
-                if VARIANTS[v][1].get("demos") == 400 and VARIANTS[v][1].get("steps") in (4500, 9000) and ceiling > 0:
+                if VARIANTS[v][1].get("demos") == 400 and ceiling > 0:
                     lines.append(f"- {v}: vision / privileged (roles_fuse2_demos400_steps4500, "
                                  f"{100 * ceiling:.0f}%) overall success = {row['overall']['rate'] / ceiling:.2f} "
                                  "(target >= 0.8)")

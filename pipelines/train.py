@@ -190,8 +190,8 @@ class Trainer:
         self.loader = make_loader(self.spec, cfg.batch_size, num_workers=cfg.num_workers, seed=cfg.seed,
                                   rank=self.rank, world_size=self.world, shuffle=cfg.shuffle, resume=data_state)
         self.loss_module = LossModule(self.model)
-        self.keyframes, self.keyframe_summary = None, None
-        if cfg.keyframe_weight > 0 or cfg.start_weight > 0:
+        self.keyframes, self.keyframe_summary, self.cond_keyframes = None, None, None
+        if cfg.keyframe_weight > 0 or cfg.start_weight > 0 or cfg.cond_aux_keyframes > 0:
             from pipelines.keyframes import keyframe_weights, start_weights
 
             paths = data_paths(cfg)
@@ -205,17 +205,11 @@ class Trainer:
                         mean = sum(both.values()) / len(both)
                         start = {k: w / mean for k, w in both.items()}
                     self.keyframes, self.keyframe_summary = start, {**(self.keyframe_summary or {}), **summary}
+                if cfg.cond_aux_keyframes > 0:   # arch.cond_aux's per-sample weights; the flow loss keeps its own
+                    self.cond_keyframes, summary = keyframe_weights(paths, cfg.cond_aux_keyframes)
+                    self.keyframe_summary = {**(self.keyframe_summary or {}), "cond_aux": summary}
             except ValueError as exc:
                 raise ConfigError(str(exc)) from None
-        self.cond_keyframes = None
-        if cfg.cond_aux_keyframes > 0:   # arch.cond_aux's per-sample weights: the state's unexplained share
-            from pipelines.keyframes import keyframe_weights
-
-            try:
-                self.cond_keyframes, summary = keyframe_weights(data_paths(cfg), cfg.cond_aux_keyframes)
-            except ValueError as exc:
-                raise ConfigError(str(exc)) from None
-            self.keyframe_summary = {**(self.keyframe_summary or {}), "cond_aux": summary}
         if self.world > 1:
             self.loss_module = torch.nn.parallel.DistributedDataParallel(
                 self.loss_module, device_ids=[self.device.index] if self.device.type == "cuda" else None)
@@ -328,11 +322,10 @@ class Trainer:
         raw = next(it)
         wait = time.perf_counter() - t
         batch = {k: (v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in raw.items()}
-        if self.keyframes is not None:   # each sample's action-loss weight (pipelines/keyframes.py)
-            batch["weight"] = torch.tensor([self.keyframes.get(k, 1.0) for k in batch["keys"]], device=self.device)
-        if self.cond_keyframes is not None:   # arch.cond_aux's per-sample weights (cond_aux_keyframes)
-            batch["cond_weight"] = torch.tensor([self.cond_keyframes.get(k, 1.0) for k in batch["keys"]],
-                                                device=self.device)
+        # each sample's action-loss weight and arch.cond_aux's (pipelines/keyframes.py)
+        for member, weights in (("weight", self.keyframes), ("cond_weight", self.cond_keyframes)):
+            if weights is not None:
+                batch[member] = torch.tensor([weights.get(k, 1.0) for k in batch["keys"]], device=self.device)
         if self.cfg.instruction_dropout > 0:   # these samples train the unconditional policy guidance contrasts with
             drop = torch.rand(batch["cond_mask"].shape[0], generator=self.generator, device=self.device)
             text = batch["cond"][..., self.instruction_channel] > 0.5

@@ -315,8 +315,8 @@ def test_action_trim_end_masks_each_episodes_last_steps_out_of_every_chunk(data)
             # the chunk rows inside the last 3 steps lose their target; the others, state, frames and future stay
             assert torch.equal(y["action_mask"][i], x["action_mask"][i] & keep)
             assert torch.equal(y["action"][i], x["action"][i]) and torch.equal(y["future"][i], x["future"][i])
-            checked += int(t >= length - 3 - k)
-    assert checked > 0   # samples whose chunk reaches into the tail were drawn
+            checked += int(not torch.equal(y["action_mask"][i], x["action_mask"][i]))
+    assert checked > 0   # samples whose chunk reaches into the tail were drawn, and lost those rows
     from pipelines.config import load
     from pipelines.train import mixture_spec
 
