@@ -28,7 +28,7 @@ training budget (preset `small`, batch 32, lr 3e-4, --steps) and the same evalua
             (sigma 1, 2, 4, 6 cm): how precisely perception must place the objects, as an R^2 beside section 3's.
   replan    eval only: each --budget-variants vision run (EMA weights) re-planned every 1, 2 or 8 steps, and
             with ACT's temporal ensembling of overlapping chunks (`dustdata eval --ensemble`), and with one
-            initial noise per episode (`--noise episode`).
+            initial noise per episode (`--noise episode`); each --variants run re-planned every 2 and 1 steps.
   binding   the privileged `dust` with each object's colour in place of its role and the instruction's named
             colours as one more token (`dustbench privileged --binding`): the ceiling with binding left to learn.
   which     eval only: the privileged run and every budget vision run on the evaluation episodes, recording
@@ -59,7 +59,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from pipelines.demo import CONFIGS, FULL, ROBOT, Source, prepare  # noqa: E402
+from pipelines.demo import FULL, ROBOT, Source, prepare  # noqa: E402
+
+BASE = REPO / "bench" / "configs" / "joint_v1.toml"   # what every variant changes (the demo's finetune until note 71)
 
 STAGES = ("harness", "ceiling", "probes", "openloop")   # and "horizon", "changes" (--variants), "budget", "replan",
                                                         # "precision", "binding", "which", "first", "choice"
@@ -73,6 +75,7 @@ PRECISION_CM = (1.0, 2.0, 4.0, 6.0)
 # (re-planning every step) with the weights exp(-M i) of these M
 # (noise: the horizons run with one initial noise per episode)
 REPLAN = {"horizons": (1, 8), "ensembles": (0.0, 0.5), "noise": (4, 8)}
+REPLAN_VARIANTS = (2, 1)   # stage `replan` on a --variants run (its own weights): these exec horizons only
 HELD_OUT_SEED = 30_000
 FIRST, FIRST_EPISODES = 8, 30   # stage `first`: the first 8 control steps of 30 episodes per task (the choice alone)
 HANDOVER = 4   # stage `which`: the expert drives the first control steps of every episode, then the vision policy
@@ -208,6 +211,17 @@ VARIANTS = {"base": ("tiny", {}), "grid8": ("tiny", {"vision_grid": 8}), "mae": 
             "patches_fuse2_demos400_steps4500_starts4_rel_aux10_auxstarts4_trim3": (
                 "tiny", {**PATCHES400, "action_frame": "relative", "starts": STARTS4, "action_trim_end": 3,
                          "arch": {**FUSE2, "cond_aux": 10.0, "cond_aux_starts": 4}}),
+            # ... patches_..._trim3 with twice the steps (9000): the two changes that each helped, together (9000
+            # steps took the closed-loop choice from 71% to 84%, the trim took the press from 1 to 10 of 10; note 71)
+            "patches_fuse2_demos400_steps9000_starts4_rel_aux10_auxstarts4_trim3": (
+                "tiny", {**PATCHES400, "steps": 9000, "action_frame": "relative", "starts": STARTS4,
+                         "action_trim_end": 3, "arch": {**FUSE2, "cond_aux": 10.0, "cond_aux_starts": 4}}),
+            # ... patches_..._trim3 with the regression's first 4 steps counted from every change of the gripper
+            # command too (`cond_aux_events`): after a grasp, where to carry the cube is a second choice (note 67),
+            # made in the steps after the gripper closes, which `cond_aux_starts = 4` alone does not regress
+            "patches_fuse2_demos400_steps4500_starts4_rel_aux10_auxstarts4_trim3_events": (
+                "tiny", {**PATCHES400, "action_frame": "relative", "starts": STARTS4, "action_trim_end": 3,
+                         "cond_aux_events": True, "arch": {**FUSE2, "cond_aux": 10.0, "cond_aux_starts": 4}}),
             # ... patches_..._trim3 with the regression weighted by each sample's keyframe weight squared
             # (`cond_aux_keyframes = 2`) in place of the first 4 steps only: the pick tasks' samples after the grasp
             # are 1.5-3.5x the mean keyframe weight (where the carried cube goes, a second choice), the drawers'
@@ -326,7 +340,8 @@ def frames_label(variant: str) -> str:
         if change.get("frames") == "patches" and change.get("patch_pool", 6) != 6 else ""
     label += f", chunk regressed from the condition x{change['arch']['cond_aux']:g}" \
         if change.get("arch", {}).get("cond_aux") else ""
-    label += f" (on the first {change['arch']['cond_aux_starts']} steps)" \
+    label += f" (on the first {change['arch']['cond_aux_starts']} steps" \
+        + (" after the start and after each gripper change)" if change.get("cond_aux_events") else ")") \
         if change.get("arch", {}).get("cond_aux_starts") else ""
     label += f" (weighted by keyframe weight ^ {change['cond_aux_keyframes']:g})" if change.get("cond_aux_keyframes") else ""
     label += f", first {change.get('start_steps', 4)} steps x{change['start_weight']:g}" if change.get("start_weight") else ""
@@ -492,7 +507,7 @@ def train(out: Path, d: dict[str, Path], model: str, condition: str, seed: int, 
     if not (run / "summary.json").exists():
         tower, change = VARIANTS[variant]
         d = tower_data(out, d, tower)
-        base = tomllib.loads((CONFIGS / "demo_joint.toml").read_text())
+        base = tomllib.loads(BASE.read_text())
         path = [str(d["robot-priv"] if condition == "privileged" else d["robot"])]
         # the colour-and-instruction scene tokens (section 10): the named colours, or the instruction's MiniLM tokens
         bind = {"binding": True, "binding_text": "text", "binding_words": "words"}.get(change.get("scene"), False)
@@ -946,7 +961,7 @@ def report(out: Path, args, seeds: list[int]) -> str:
     diag = out / "diagnose"
     lines = ["# DustBench diagnosis", "",
              f"Written by `bench/diagnose.py` ({time.strftime('%Y-%m-%d %H:%M')}, report written on {cpu_model()}; each wall time names the CPU it ran on). Data: 25 expert "
-             "demos per task (seeds 0..24, the demo's and the reproduction's), 5 held-out demos per task (seeds "
+             "demos per task (seeds 0..24, the reproduction's, and the demo's until note 71), 5 held-out demos per task (seeds "
              f"30000..). Training: preset `small`, batch 32, lr 3e-4, {args.steps} steps, from scratch; evaluation: "
              f"seed set 0, {args.episodes} episodes per task, N_A = 4, exec horizon k/2. Success % [95% Wilson].", ""]
     if EARLIER.exists():
@@ -1118,10 +1133,12 @@ def report(out: Path, args, seeds: list[int]) -> str:
                         lines.append(f"- {m}, {frames} frames, {w} weights: vision / privileged overall success = "
                                      f"{v[1]['overall']['rate'] / p[1]['overall']['rate']:.2f} (target >= 0.8)")
         lines.append("")
-    replan = {v: [(label, json.loads(res.read_text())["settings"][0]) for label, res in replan_results(out, v)
-                  if res.exists()] for v in BUDGET_VARIANTS}
+    replan = {v: rows for v in (*BUDGET_VARIANTS, *VARIANTS)
+              if len(rows := [(label, json.loads(res.read_text())["settings"][0])
+                              for label, res in replan_results(out, v) if res.exists()]) > (v not in BUDGET_VARIANTS)}
     if any(replan.values()):
-        lines += ["## 7. Re-planning and chunk ensembling (eval only, the budget runs of section 6, EMA weights)", "",
+        lines += ["## 7. Re-planning and chunk ensembling (eval only: the budget runs of section 6 with their EMA "
+                  "weights, section 4's runs with their own)", "",
                   "The same run and episodes re-planned every H steps (chunk k = 8; the default H = 4), and with "
                   "ACT's temporal ensembling (re-planning every step, the executed action the exp(-M i)-weighted "
                   "mean of every chunk's action for that step, i = 0 the oldest), and with every plan of an episode "
@@ -1339,9 +1356,12 @@ def which_table(out: Path, args) -> list[str]:
 
 
 def replan_results(out: Path, variant: str) -> list[tuple[str, Path]]:
-    """Stage `replan`'s evaluations of the budget run `variant` (dust, vision, EMA weights): (label, results.json),
-    the default H = 4 first."""
+    """Stage `replan`'s evaluations of the run `variant` (dust, vision; a budget run's EMA weights, a section-4 run's
+    own): (label, results.json), the default H = 4 first."""
     base = out / "eval" / run_dir(out, "dust", "vision", 0, variant).name
+    if variant not in BUDGET_VARIANTS:
+        return [("H = 4 (default)", base / "results.json")] + [(f"H = {h}", base / f"h{h}" / "results.json")
+                                                                for h in REPLAN_VARIANTS]
     return ([("H = 4 (default)", base / "ema" / "results.json")]
             + [(f"H = {h}", base / f"h{h}" / "ema" / "results.json") for h in REPLAN["horizons"]]
             + [(f"ensemble M = {m:g}, H = 1", base / f"e{m:g}" / "ema" / "results.json") for m in REPLAN["ensembles"]]
@@ -1470,6 +1490,11 @@ def main() -> int:
                     which_stage(args.out, run, FIRST_EPISODES, first=FIRST)
                     report(args.out, args, seeds)
         if "replan" in stages:   # eval only: a budget run re-planned more or less often, and ensembled
+            for variant in [v for v in args.variants.split(",") if v and v not in BUDGET_VARIANTS]:
+                run = run_dir(args.out, "dust", "vision", 0, variant)   # a section-4 run: its exec horizons
+                for h in REPLAN_VARIANTS if (run / "summary.json").exists() else ():
+                    closed_loop(args.out, run, args.episodes, h)
+                    report(args.out, args, seeds)
             for variant in args.budget_variants.split(","):
                 run = run_dir(args.out, "dust", "vision", 0, variant)
                 if (run / "summary.json").exists():

@@ -35,7 +35,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipelines.demo import CONFIGS, FULL, QUICK, ROBOT, Source, prepare, sources  # noqa: E402
+from pipelines.demo import FULL, QUICK, ROBOT, Source, prepare, sources  # noqa: E402
+
+BASE = REPO / "bench" / "configs" / "joint_v1.toml"   # every row's base (the demo's finetune until 2026-12-22)
 
 ROWS = ("main", "ablation", "scaling", "pretrain", "joint", "joint_matched", "zero_vision", "noise_mse")
 FEW = 5                                    # demos per task for the few-demo rows
@@ -69,7 +71,7 @@ class Repro:
         self.out, self.seeds, self.steps, self.episodes, self.workers = out, list(range(seeds)), steps, episodes, workers
         self.collect = collect   # only gather what earlier runs finished: no data, training or evaluation
         self.sizes = QUICK if quick else FULL
-        self.base = tomllib.loads((CONFIGS / "demo_joint.toml").read_text())
+        self.base = tomllib.loads(BASE.read_text())
         if quick:
             self.base.update(preset="tiny", batch_size=8, num_workers=1)
 

@@ -368,10 +368,10 @@ class Encoders(nn.Module):
         if self.cond_aux is not None and self.training and "action" in batch:
             pred = self.cond_regression(batch["cond"], mask, out)
             mk = batch["action_mask"]
-            if self.cond_aux_starts:
-                if "t" not in batch:
+            if self.cond_aux_starts:   # `since`: steps since the last decision point (the trainer's cond_aux_events)
+                if "t" not in batch and "since" not in batch:
                     raise ValueError("cond_aux_starts: the batch needs `t` (each sample's control step in its episode)")
-                mk = mk & (batch["t"] < self.cond_aux_starts)[:, None, None]
+                mk = mk & (batch.get("since", batch.get("t")) < self.cond_aux_starts)[:, None, None]
             # the trainer's per-sample weights (cond_aux_keyframes), if any
             self._cond_aux = masked_mse(pred, batch["action"], mk, batch.get("cond_weight"))
         return out

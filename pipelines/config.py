@@ -70,6 +70,9 @@ class TrainConfig:
     cond_aux_keyframes: float = 0.0                # weight arch.cond_aux's regression of each sample by its keyframe
                                                    # weight to this power (pipelines/keyframes.py; 0: uniform): the
                                                    # decisions wherever in an episode they fall (after a grasp too)
+    cond_aux_events: bool = False                  # arch.cond_aux_starts counts its first steps from every change
+                                                   # of a binary action command too (a gripper closing or opening:
+                                                   # after a grasp, where to carry it), not only from the start
     start_weight: float = 0.0                      # weight the action loss of each episode's first start_steps
                                                    # samples by this, normalized to mean 1 (0: uniform): where the
                                                    # choice is made, before the arm's motion shows it
@@ -124,6 +127,8 @@ class TrainConfig:
                                                      or float(self.arch.get("cond_aux", 0)) > 0),
                    f"cond_aux_keyframes={self.cond_aux_keyframes}: a power >= 0, and > 0 only with arch.cond_aux > 0 "
                    f"(the regression it weights)"),
+                  (not self.cond_aux_events or int(self.arch.get("cond_aux_starts", 0)) > 0,
+                   "cond_aux_events: only with arch.cond_aux_starts > 0 (the steps it counts from each decision point)"),
                   (0 <= self.state_dropout < 1,
                    f"state_dropout is a fraction of the samples in [0, 1), got {self.state_dropout}"),
                   (self.frames in ("frozen", "learned", "patches"),

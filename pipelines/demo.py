@@ -25,6 +25,7 @@ from pathlib import Path
 from dustdata.cli import main as dustdata
 from dustdata.sim.dustbench import TASKS
 from dustdata.sim.dustbench import cli as bench_cli
+from pipelines.machine import cpu_model
 
 ROBOT, VIDEO_ROBOT = "dustbench_cartesian", "dustbench_arm"
 CAMERAS = ["side", "wrist", "ego_view"]   # the condition layout of every stage, so the pretrained head fits
@@ -44,8 +45,8 @@ class Sizes:
     workers: int = 2
 
 
-FULL = Sizes(tuple(TASKS), robot_episodes=25, video_episodes=25, human_episodes=10, preset="small",
-             pretrain_steps=300, finetune_steps=1500, batch_size=32, eval_episodes=10)
+FULL = Sizes(tuple(TASKS), robot_episodes=200, video_episodes=25, human_episodes=10, preset="small",
+             pretrain_steps=300, finetune_steps=3000, batch_size=32, eval_episodes=10)
 QUICK = Sizes(("press_button", "open_drawer"), robot_episodes=2, video_episodes=2, human_episodes=1, preset="tiny",
               pretrain_steps=4, finetune_steps=6, batch_size=8, eval_episodes=1)
 
@@ -120,7 +121,7 @@ def train(out: Path, s: Sizes, data: dict[str, Path]) -> dict[str, Path]:
     jobs = [("demo_pretrain.toml", "pretrain", s.pretrain_steps, [f"data.0.path={str(data['video'])!r}"]),
             ("demo_joint.toml", "finetune", s.finetune_steps,
              [f"init_from={str(runs['pretrain'])!r}", f"data.0.path={str(data['robot'])!r}",
-              f"data.1.path={str(data['human'])!r}"])]
+              f"data.1.path={str(data['human'])!r}", f"data.2.path={str(data['robot'])!r}"])]
     for config, name, steps, paths in jobs:
         if not (runs[name] / "summary.json").exists():
             sets = [f"out={str(runs[name])!r}", f"steps={steps}", *sizes, *paths]
@@ -137,7 +138,7 @@ def evaluate(out: Path, s: Sizes, run: Path) -> dict:
     return json.loads(results.read_text())
 
 
-def report(out: Path, s: Sizes, data: dict[str, Path], runs: dict[str, Path], seconds: float) -> Path:
+def report(out: Path, s: Sizes, data: dict[str, Path], runs: dict[str, Path], seconds: dict[str, float]) -> Path:
     step(["inspect", str(data["robot"]), "--png", str(out / "contact_sheet.png")])
     counts = {n: json.loads((p / "manifest.json").read_text()) for n, p in data.items()}
     table = (out / "eval" / "results.md").read_text()
@@ -145,7 +146,9 @@ def report(out: Path, s: Sizes, data: dict[str, Path], runs: dict[str, Path], se
     lines = [
         "# DustBench demo report", "",
         f"{'Quick smoke run' if s is QUICK else 'Full demo'}: {len(s.tasks)} tasks, preset `{s.preset}`, "
-        f"{time.strftime('%Y-%m-%d %H:%M')}, {seconds / 60:.1f} min on this machine.", "",
+        f"{time.strftime('%Y-%m-%d %H:%M')}, {sum(seconds.values()) / 60:.1f} min on this machine ({cpu_model()}; "
+        f"{', '.join(f'{n} {v / 60:.1f}' for n, v in seconds.items())} min; a stage kept from an earlier run "
+        "counts ~0).", "",
         "## Data", "", "| dataset | episodes | samples | embodiment |", "|---|---|---|---|",
         *[f"| {n} | {sum(x['episodes'] for x in m['shards'])} | {sum(x['samples'] for x in m['shards'])} | "
           f"{', '.join(m['embodiments'])} |" for n, m in counts.items()], "",
@@ -164,10 +167,18 @@ def report(out: Path, s: Sizes, data: dict[str, Path], runs: dict[str, Path], se
 def run(out: Path, quick: bool) -> int:
     s, t0 = (QUICK if quick else FULL), time.time()
     out.mkdir(parents=True, exist_ok=True)
-    data = prepare(out, s)
-    runs = train(out, s, data)
-    evaluate(out, s, runs["finetune"])
-    path = report(out, s, data, runs, time.time() - t0)
+    seconds = {}
+
+    def timed(name: str, fn, *args):
+        t = time.time()
+        result = fn(*args)
+        seconds[name] = time.time() - t
+        return result
+
+    data = timed("data", prepare, out, s)
+    runs = timed("train", train, out, s, data)
+    timed("eval", evaluate, out, s, runs["finetune"])
+    path = report(out, s, data, runs, seconds)
     print(f"\ndemo done in {(time.time() - t0) / 60:.1f} min: {path}")
     return 0
 

@@ -190,9 +190,9 @@ class Trainer:
         self.loader = make_loader(self.spec, cfg.batch_size, num_workers=cfg.num_workers, seed=cfg.seed,
                                   rank=self.rank, world_size=self.world, shuffle=cfg.shuffle, resume=data_state)
         self.loss_module = LossModule(self.model)
-        self.keyframes, self.keyframe_summary, self.cond_keyframes = None, None, None
-        if cfg.keyframe_weight > 0 or cfg.start_weight > 0 or cfg.cond_aux_keyframes > 0:
-            from pipelines.keyframes import keyframe_weights, start_weights
+        self.keyframes, self.keyframe_summary, self.cond_keyframes, self.since = None, None, None, None
+        if cfg.keyframe_weight > 0 or cfg.start_weight > 0 or cfg.cond_aux_keyframes > 0 or cfg.cond_aux_events:
+            from pipelines.keyframes import decision_steps, keyframe_weights, start_weights
 
             paths = data_paths(cfg)
             try:
@@ -208,6 +208,9 @@ class Trainer:
                 if cfg.cond_aux_keyframes > 0:   # arch.cond_aux's per-sample weights; the flow loss keeps its own
                     self.cond_keyframes, summary = keyframe_weights(paths, cfg.cond_aux_keyframes)
                     self.keyframe_summary = {**(self.keyframe_summary or {}), "cond_aux": summary}
+                if cfg.cond_aux_events:   # each sample's steps since its episode's last decision point
+                    self.since, summary = decision_steps(paths)
+                    self.keyframe_summary = {**(self.keyframe_summary or {}), "cond_aux_events": summary}
             except ValueError as exc:
                 raise ConfigError(str(exc)) from None
         if self.world > 1:
@@ -326,6 +329,9 @@ class Trainer:
         for member, weights in (("weight", self.keyframes), ("cond_weight", self.cond_keyframes)):
             if weights is not None:
                 batch[member] = torch.tensor([weights.get(k, 1.0) for k in batch["keys"]], device=self.device)
+        if self.since is not None:   # what arch.cond_aux_starts counts in place of `t`
+            steps = zip(batch["keys"], batch["t"].tolist())
+            batch["since"] = torch.tensor([self.since.get(k, t) for k, t in steps], device=self.device)
         if self.cfg.instruction_dropout > 0:   # these samples train the unconditional policy guidance contrasts with
             drop = torch.rand(batch["cond_mask"].shape[0], generator=self.generator, device=self.device)
             text = batch["cond"][..., self.instruction_channel] > 0.5

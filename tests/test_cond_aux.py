@@ -3,6 +3,8 @@ auxiliary loss beside the flow loss: what it regresses from, that its gradient r
 the first step, that it is training-only, and a run with it (the Policy, init_from either way)."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -57,12 +59,13 @@ def test_the_aux_loss_is_the_chunk_regressed_from_the_mean_text_token_and_is_add
         plain.enc.cond_regression(batch["cond"], batch["cond_mask"], out)
 
 
-def only_the_first_sample_counts(cfg, member: str, rest, first) -> tuple:
-    """A batch whose `member` is `first` for its first sample and `rest` for the others, which leaves only the
-    first counting in the regression: its loss must be the masked MSE of that sample's chunk alone."""
+def only_the_first_sample_counts(cfg, member: str, rest, first, **also) -> tuple:
+    """A batch whose `member` is `first` for its first sample and `rest` for the others (and the members `also`
+    for every sample), which leaves only the first counting in the regression: its loss must be the masked MSE of
+    that sample's chunk alone."""
     torch.manual_seed(0)
     model = build_model("dust", cfg)
-    batch = batch_of(cfg)
+    batch = {**batch_of(cfg), **also}
     batch[member] = torch.full((len(batch["cond"]),), rest)
     batch[member][0] = first
     out = model.enc.condition(batch)
@@ -98,13 +101,45 @@ def test_cond_aux_keyframes_weights_each_samples_regression(data, tmp_path):
     got, _ = t._batch(iter(t.loader))
     assert got["cond_weight"].tolist() == pytest.approx([want[k] for k in got["keys"]])
     t.fit()
-    import json
-
     assert json.loads((tmp_path / "kf" / "run.json").read_text())["keyframes"]["cond_aux"]["power"] == 1.0
     from pipelines.config import ConfigError
 
     with pytest.raises(ConfigError, match="only with arch.cond_aux > 0"):
         load(base={**base, "out": "x", "cond_aux_keyframes": 1.0})
+
+
+def test_cond_aux_events_counts_the_first_steps_after_every_gripper_change_too(data, tmp_path):
+    # the batch's `since` (steps since the last decision point), when given, is what cond_aux_starts counts: every
+    # sample is at its episode's step 0 here, and only the first is within 4 steps of a decision point
+    cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_aux=1.0, cond_aux_starts=4)
+    only_the_first_sample_counts(cfg, "since", 9, 2, t=torch.zeros(len(batch_of(cfg)["cond"]), dtype=torch.long))
+    # the trainer's decision points: each episode's start and each step whose gripper command differs from the step
+    # before's (the fixture's first episode closes its gripper once, at step 10; the second never changes)
+    from dustdata.samples import decode_npy
+    from test_pipeline_data import members
+
+    command = {}
+    for key, m in members(data).items():
+        meta = json.loads(m["meta.json"])
+        command[(meta["episode"], meta["t"])] = (key, decode_npy(m["action.npy"])[0, -1] > 0.5)
+    changes = [(ep, t) for (ep, t), (_, c) in command.items() if t and c != command[(ep, t - 1)][1]]
+    assert len(changes) == 1 and changes[0][1] == 10
+    base = {"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}]}
+    t = Trainer(load(base={**base, "out": str(tmp_path / "ev"), "cond_aux_events": True,
+                           "arch": {"cond_aux": 0.5, "cond_aux_starts": 4}}))
+    ep = changes[0][0]
+    assert {step: t.since[key] for (e, step), (key, _) in command.items() if e == ep} == \
+        {step: step if step < 10 else step - 10 for step in range(12)}
+    assert all(t.since[key] == step for (e, step), (key, _) in command.items() if e != ep)
+    got, _ = t._batch(iter(t.loader))
+    assert got["since"].tolist() == [t.since[k] for k in got["keys"]]
+    t.fit()
+    summary = json.loads((tmp_path / "ev" / "run.json").read_text())["keyframes"]["cond_aux_events"]
+    assert summary == {"samples": 24, "events": 1, "episodes": 2}
+    from pipelines.config import ConfigError
+
+    with pytest.raises(ConfigError, match="only with arch.cond_aux_starts > 0"):
+        load(base={**base, "out": "x", "cond_aux_events": True, "arch": {"cond_aux": 0.5}})
 
 
 def test_its_gradient_reaches_the_condition_encoder_at_the_first_step():
