@@ -61,7 +61,7 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from pipelines.demo import FULL, ROBOT, Source, prepare  # noqa: E402
 
-BASE = REPO / "bench" / "configs" / "joint_v1.toml"   # what every variant changes (the demo's finetune until note 71)
+BASE = REPO / "bench" / "configs" / "joint_v1.toml"   # what every variant changes (the demo's finetune until note 72)
 
 STAGES = ("harness", "ceiling", "probes", "openloop")   # and "horizon", "changes" (--variants), "budget", "replan",
                                                         # "precision", "binding", "which", "first", "choice"
@@ -961,7 +961,7 @@ def report(out: Path, args, seeds: list[int]) -> str:
     diag = out / "diagnose"
     lines = ["# DustBench diagnosis", "",
              f"Written by `bench/diagnose.py` ({time.strftime('%Y-%m-%d %H:%M')}, report written on {cpu_model()}; each wall time names the CPU it ran on). Data: 25 expert "
-             "demos per task (seeds 0..24, the reproduction's, and the demo's until note 71), 5 held-out demos per task (seeds "
+             "demos per task (seeds 0..24, the reproduction's, and the demo's until note 72), 5 held-out demos per task (seeds "
              f"30000..). Training: preset `small`, batch 32, lr 3e-4, {args.steps} steps, from scratch; evaluation: "
              f"seed set 0, {args.episodes} episodes per task, N_A = 4, exec horizon k/2. Success % [95% Wilson].", ""]
     if EARLIER.exists():
