@@ -130,7 +130,7 @@ def decision_steps(paths) -> tuple[dict[str, int], dict]:
     from dustdata.shards.rewrite import read_samples
 
     since: dict[str, int] = {}
-    events = 0
+    events = episode_count = 0
     for root in map(Path, paths):
         manifest = load_manifest(root)
         binary = {name: [i for i, m in enumerate(Embodiment(spec).norm_modes("action")) if m == "binary"]
@@ -144,6 +144,7 @@ def decision_steps(paths) -> tuple[dict[str, int], dict]:
                 meta = json.loads(m["meta.json"])
                 command = decode_npy(m["action.npy"])[0, binary.get(meta["embodiment"], [])] > 0.5
                 episodes.setdefault(str(meta["episode"]), []).append((int(meta["t"]), key, command))
+        episode_count += len(episodes)
         for rows in episodes.values():
             rows.sort(key=lambda r: r[0])
             last, before = rows[0][0], None
@@ -155,6 +156,5 @@ def decision_steps(paths) -> tuple[dict[str, int], dict]:
                 since[key], before = t - last, command
     if not since:
         raise ValueError("cond_aux_events: the mixture has no samples with actions")
-    summary = {"samples": len(since), "events": events,
-               "episodes": len({k for k, s in since.items() if s == 0}) - events}
+    summary = {"samples": len(since), "events": events, "episodes": episode_count}
     return since, summary
