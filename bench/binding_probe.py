@@ -310,7 +310,8 @@ def policy_choice(run: Path, test: dict, step: int = 4, batch: int = 50) -> dict
                      if k in rows[0]}
             with torch.no_grad():
                 enc = policy.model.enc
-                pred = enc.cond_regression(stack["cond"], stack["cond_mask"], enc.condition(stack)).numpy()
+                ids = torch.tensor([policy.info[r["embodiment"]]["id"] for r in rows])
+                pred = enc.cond_regression(stack["cond"], stack["cond_mask"], enc.condition(stack), ids).numpy()
             head = [policy.normalizer.denormalize_action(r["embodiment"], a, r["raw_state"]) for r, a in zip(rows, pred)]
             ways["head"].append(np.stack(head)[:, step - 1, :2] - start)
     out = {"run": run.name, "way_step": step, "wall_s": round(time.time() - t0)}

@@ -50,6 +50,10 @@ class DustConfig:
     # decisions, where the instruction and the frames say which way to set off; later samples' chunks follow mostly
     # from the state, which the regression does not see (0: every sample)
     cond_aux_starts: int = 0
+    # that regression's output layer one per embodiment (GR00T's CategorySpecificLinear, as the action decoder's):
+    # the same instruction and scene ask different chunks of a robot and of a human hand, and one shared map is
+    # pulled toward both (False: one map for every embodiment)
+    cond_aux_embodiment: bool = False
     # which encoder: "keypoints" (the conv stack and spatial softmax) or "patches" (ViT's patch embedding of the raw
     # frame: sqrt(keypoints) x sqrt(keypoints) cells, each area-averaged to patch_pool x patch_pool pixels)
     frame_encoder: str = "keypoints"
@@ -91,6 +95,8 @@ class DustConfig:
         if self.cond_aux_starts < 0 or (self.cond_aux_starts and self.cond_aux <= 0):
             raise ValueError(f"cond_aux_starts={self.cond_aux_starts}: a number of first steps >= 0, and > 0 only with "
                              f"cond_aux > 0 (the regression it restricts)")
+        if self.cond_aux_embodiment and self.cond_aux <= 0:
+            raise ValueError("cond_aux_embodiment: only with cond_aux > 0 (the regression whose output it splits)")
         self.grid  # noqa: B018 (validates)
 
     def to_dict(self) -> dict:

@@ -321,8 +321,9 @@ class Encoders(nn.Module):
         self._aux = None
         self.cond_aux = None
         if cfg.cond_aux > 0:   # the chunk from the condition alone (its text tokens' mean), no state: see DustConfig
-            self.cond_aux = nn.Sequential(nn.Linear(cfg.cond_out, 256), nn.GELU(), nn.Linear(256, 256), nn.GELU(),
-                                          nn.Linear(256, cfg.chunk * cfg.action_dim))
+            out = (CategorySpecificLinear(n, 256, cfg.chunk * cfg.action_dim) if cfg.cond_aux_embodiment
+                   else nn.Linear(256, cfg.chunk * cfg.action_dim))
+            self.cond_aux = nn.Sequential(nn.Linear(cfg.cond_out, 256), nn.GELU(), nn.Linear(256, 256), nn.GELU(), out)
         self.cond_aux_weight, self.chunk, self.action_dim = cfg.cond_aux, cfg.chunk, cfg.action_dim
         self.cond_aux_starts = cfg.cond_aux_starts
         self._cond_aux = None
@@ -366,7 +367,7 @@ class Encoders(nn.Module):
         out = out if self.cond_film is None else self.cond_film(given, mask, out)
         out = out if self.cond_query is None else self.cond_query(given, mask, out)
         if self.cond_aux is not None and self.training and "action" in batch:
-            pred = self.cond_regression(batch["cond"], mask, out)
+            pred = self.cond_regression(batch["cond"], mask, out, batch["embodiment"])
             mk = batch["action_mask"]
             if self.cond_aux_starts:   # `since`: steps since the last decision point (the trainer's cond_aux_events)
                 if "t" not in batch and "since" not in batch:
@@ -376,15 +377,20 @@ class Encoders(nn.Module):
             self._cond_aux = masked_mse(pred, batch["action"], mk, batch.get("cond_weight"))
         return out
 
-    def cond_regression(self, given: torch.Tensor, mask: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    def cond_regression(self, given: torch.Tensor, mask: torch.Tensor, out: torch.Tensor,
+                        embodiment: torch.Tensor | None = None) -> torch.Tensor:
         """`arch.cond_aux`'s chunk [B, k, d_a] (normalized), regressed from the mean of the condition's text tokens
         (of all its real tokens where a sample has no text): given, Phi_t as the loader built it; out, the condition
-        as `condition` returns it. bench/binding_probe.py --policy scores the way it points on new layouts."""
+        as `condition` returns it; embodiment [B], the ids arch.cond_aux_embodiment's output layer picks (None: 0).
+        bench/binding_probe.py --policy scores the way it points on new layouts."""
         if self.cond_aux is None:
             raise ValueError("this model has no condition regression head (arch.cond_aux = 0)")
         pick = mask & text_rows(given)
         pick = torch.where(pick.any(1, keepdim=True), pick, mask)[..., None].to(out.dtype)
         pooled = (out * pick).sum(1) / pick.sum(1).clamp(min=1)
+        if isinstance(self.cond_aux[-1], CategorySpecificLinear):
+            ids = torch.zeros(len(out), dtype=torch.long, device=out.device) if embodiment is None else embodiment
+            return self.cond_aux[-1](self.cond_aux[:-1](pooled), ids).view(len(out), self.chunk, self.action_dim)
         return self.cond_aux(pooled).view(len(out), self.chunk, self.action_dim)
 
     def with_aux(self, total: torch.Tensor, parts: dict) -> tuple[torch.Tensor, dict]:

@@ -286,7 +286,7 @@ class Trainer:
         film_keys += ("cond_query_sources",) if fresh_query else ()
         # and the condition's auxiliary regression head: a training-time head, fresh here or dropped from the source
         fresh_aux = theirs["cond_aux"] == 0 and mine["cond_aux"] > 0
-        film_keys += ("cond_aux", "cond_aux_starts")
+        film_keys += ("cond_aux", "cond_aux_starts", "cond_aux_embodiment")
         # and the frame tokens' positions (a video-pretrained head without them learns them in finetuning)
         fresh_pos = theirs["cond_pos_cameras"] == 0 and mine["cond_pos_cameras"] > 0
         pos_keys = ("cond_pos_cameras",) if fresh_pos else ()
@@ -306,7 +306,7 @@ class Trainer:
             weights.update({k: v for k, v in self.model.state_dict().items() if k.startswith("enc.cond_query.")})
         if fresh_pos:
             weights.update({k: v for k, v in self.model.state_dict().items() if k.startswith("enc.cond.pos.")})
-        if fresh_aux:
+        if fresh_aux or (mine["cond_aux"] > 0 and theirs["cond_aux_embodiment"] != mine["cond_aux_embodiment"]):
             weights.update({k: v for k, v in self.model.state_dict().items() if k.startswith("enc.cond_aux.")})
         elif mine["cond_aux"] == 0:   # a head this run does not train: its source's is dropped
             weights = {k: v for k, v in weights.items() if not k.startswith("enc.cond_aux.")}

@@ -174,3 +174,34 @@ def test_a_run_with_it_acts_and_init_from_starts_or_drops_its_head(data, tmp_pat
     src = Policy.load(tmp_path / "with").model.state_dict()
     assert all(torch.equal(v, src[k]) for k, v in back.model.state_dict().items())
     assert not any(k.startswith("enc.cond_aux.") for k in back.model.state_dict())
+
+
+def test_cond_aux_embodiment_gives_each_embodiment_its_own_output_layer(data, tmp_path):
+    cfg = preset("tiny", vision_dim=8, cond_dim=8 + 10 + 3, cond_aux=1.0, cond_aux_embodiment=True, num_embodiments=3)
+    torch.manual_seed(0)
+    model = build_model("dust", cfg)
+    batch = {**batch_of(cfg), "embodiment": torch.tensor([0, 2, 0])}
+    out = model.enc.condition(batch)
+    head, last = model.enc.cond_aux[:-1], model.enc.cond_aux[-1]
+    hidden = head((out * (batch["cond_mask"] & (batch["cond"][..., -1] > 0.5))[..., None]).sum(1) / 2)
+    want = torch.stack([hidden[i] @ last.weight[e] + last.bias[e] for i, e in enumerate([0, 2, 0])])
+    pred = model.enc.cond_regression(batch["cond"], batch["cond_mask"], out, batch["embodiment"])
+    torch.testing.assert_close(pred, want.view_as(pred))
+    # a sample's loss reaches only its own embodiment's slot of the output layer (the trunk is shared)
+    model.enc.with_aux(torch.zeros(()), {})
+    model.enc.condition({**batch, "embodiment": torch.tensor([2, 2, 2])})
+    model.enc.with_aux(torch.zeros(()), {})[0].backward()
+    assert last.weight.grad[2].abs().sum() > 0 and not last.weight.grad[[0, 1]].any()
+    assert head[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="cond_aux_embodiment: only with cond_aux > 0"):
+        preset("tiny", cond_aux_embodiment=True)
+    # init_from a run with the shared head: the split one starts fresh, every other weight loads
+    base = {"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "data": [{"path": str(data)}]}
+    Trainer(load(base={**base, "out": str(tmp_path / "shared"), "arch": {"cond_aux": 0.5}})).fit()
+    t = Trainer(load(base={**base, "out": str(tmp_path / "split"), "init_from": str(tmp_path / "shared"),
+                           "arch": {"cond_aux": 0.5, "cond_aux_embodiment": True}}))
+    src, got = Policy.load(tmp_path / "shared").model.state_dict(), t.model.state_dict()
+    assert got["enc.cond_aux.4.weight"].dim() == 3 and src["enc.cond_aux.4.weight"].dim() == 2
+    assert all(torch.equal(got[k], v) for k, v in src.items() if not k.startswith("enc.cond_aux."))
+    t.fit()
+    acts_on_a_sample(Policy.load(tmp_path / "split"), data)
