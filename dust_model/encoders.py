@@ -16,7 +16,7 @@ from torch import nn
 from dust_model.blocks import POS_FEATURES, CategorySpecificLinear, CategorySpecificMLP, CondEncoder, \
     TimestepEmbedder, sincos_1d, sincos_2d, timestep_features
 from dust_model.config import DustConfig
-from dust_model.flow import masked_mse
+from dust_model.flow import action_mse
 
 
 class ActionEncoder(nn.Module):
@@ -360,8 +360,7 @@ class Encoders(nn.Module):
             if self.frame_aux is not None and self.training and "action" in batch:
                 x = torch.cat([feats.flatten(1), instruction, batch["state"] * batch["state_mask"]], -1)
                 pred = self.frame_aux(x).view_as(batch["action"])
-                mk = batch["action_mask"].to(pred.dtype)
-                self._aux = ((pred - batch["action"]) ** 2 * mk).sum() / mk.sum().clamp(min=1)
+                self._aux = action_mse(pred, batch["action"], batch["action_mask"])
             cond = torch.cat([cond[:, :rows] + learned.to(cond.dtype), cond[:, rows:]], 1)
         out = self.cond(cond, mask)
         out = out if self.cond_film is None else self.cond_film(given, mask, out)
@@ -374,7 +373,7 @@ class Encoders(nn.Module):
                     raise ValueError("cond_aux_starts: the batch needs `t` (each sample's control step in its episode)")
                 mk = mk & (batch.get("since", batch.get("t")) < self.cond_aux_starts)[:, None, None]
             # the trainer's per-sample weights (cond_aux_keyframes), if any
-            self._cond_aux = masked_mse(pred, batch["action"], mk, batch.get("cond_weight"))
+            self._cond_aux = action_mse(pred, batch["action"], mk, batch.get("cond_weight"))
         return out
 
     def cond_regression(self, given: torch.Tensor, mask: torch.Tensor, out: torch.Tensor,

@@ -34,6 +34,17 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
     return ((pred.float() - target.float()) ** 2 * mask).sum() / mask.sum().clamp(min=1)
 
 
+def action_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+               weight: torch.Tensor | None = None) -> torch.Tensor:
+    """masked_mse of action chunks [B, k, d] with each sample's elements weighted by 1 / its number of real
+    action dims: a sample counts by its real chunk steps, whatever its embodiment's action width, so a mixture's
+    weights are each embodiment's share of the loss. (A mean over elements gives a sample of a 30-dim human hand
+    7.5 times the weight of a 4-dim arm's; within one embodiment the two are the same.) `weight` [B] as masked_mse's."""
+    mask = mask.expand_as(pred)
+    per = 1 / mask.any(1).sum(-1).clamp(min=1).to(pred.dtype)   # [B]
+    return masked_mse(pred, target, mask, per if weight is None else per * weight.to(pred.dtype))
+
+
 def has_action(batch: dict) -> torch.Tensor:
     return batch["action_mask"].flatten(1).any(1)
 
@@ -53,7 +64,7 @@ def dual_loss(model, batch: dict, joint: bool = False, lambda_wm: float = 1.0, s
     tau_o = torch.where(batch["future_mask"], tau_o, torch.zeros_like(tau_o))
     eps_a, eps_o = randn_like(action, generator), randn_like(future, generator)
     v_a, v_o = model.velocity(batch, noised(action, tau_a, eps_a), tau_a, noised(future, tau_o, eps_o), tau_o)
-    l_a = masked_mse(v_a, action - eps_a, batch["action_mask"], batch.get("weight"))
+    l_a = action_mse(v_a, action - eps_a, batch["action_mask"], batch.get("weight"))
     l_wm = masked_mse(v_o, future - eps_o, batch["future_mask"][:, None, None])
     return l_a + lambda_wm * l_wm, {"action": l_a.detach(), "wm": l_wm.detach()}
 
@@ -65,4 +76,4 @@ def action_loss(model, batch: dict, s: float = 0.999, generator: torch.Generator
     tau = torch.where(has_action(batch), tau, torch.zeros_like(tau))
     eps = randn_like(action, generator)
     v_a, extras = model.velocity(batch, noised(action, tau, eps), tau)
-    return masked_mse(v_a, action - eps, batch["action_mask"], batch.get("weight")), extras
+    return action_mse(v_a, action - eps, batch["action_mask"], batch.get("weight")), extras

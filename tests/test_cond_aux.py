@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from dust_model import build as build_model, preset
-from dust_model.flow import masked_mse
+from dust_model.flow import action_mse
 from pipelines.config import load
 from pipelines.policy import Policy
 from pipelines.train import Trainer
@@ -44,7 +44,7 @@ def test_the_aux_loss_is_the_chunk_regressed_from_the_mean_text_token_and_is_add
     text = (batch["cond_mask"] & (batch["cond"][..., -1] > 0.5))[..., None].float()
     assert text.sum() == 3 * 2   # two text tokens per sample
     pred = model.enc.cond_aux((out * text).sum(1) / text.sum(1)).view_as(batch["action"])
-    want = masked_mse(pred, batch["action"], batch["action_mask"])
+    want = action_mse(pred, batch["action"], batch["action_mask"])
     torch.testing.assert_close(model.enc.cond_regression(batch["cond"], batch["cond_mask"], out), pred)
     torch.testing.assert_close(parts["cond_bc"], want)
     torch.testing.assert_close(model.enc._cond_aux, want)   # the pass above left it for the next loss: clear it
@@ -72,7 +72,7 @@ def only_the_first_sample_counts(cfg, member: str, rest, first, **also) -> tuple
     pred = model.enc.cond_regression(batch["cond"], batch["cond_mask"], out)
     mk = batch["action_mask"].clone()
     mk[1:] = False
-    torch.testing.assert_close(model.enc._cond_aux, masked_mse(pred, batch["action"], mk))
+    torch.testing.assert_close(model.enc._cond_aux, action_mse(pred, batch["action"], mk))
     model.enc.with_aux(torch.zeros(()), {})
     return model, batch
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from dust_model.flow import masked_mse
+from dust_model.flow import action_mse, masked_mse
 from pipelines.config import ConfigError, load
 from pipelines.keyframes import _errors, keyframe_weights, start_weights
 from pipelines.train import Trainer
@@ -59,6 +59,27 @@ def test_the_weighted_loss_is_the_per_sample_weighted_mean():
     per = ((pred - target) ** 2).mean((1, 2))
     torch.testing.assert_close(masked_mse(pred, target, mask, w), (per * w).sum() / w.sum())
     torch.testing.assert_close(masked_mse(pred, target, mask, torch.ones(3)), masked_mse(pred, target, mask))
+
+
+def test_the_action_loss_counts_each_sample_by_its_steps_not_by_its_embodiments_action_width():
+    # a 30-dim hand and a 4-dim arm (padded to 32 dims): each sample weighs the same, where a mean over elements
+    # would give the hand 7.5 times the arm's weight; a trimmed step drops out of its sample only
+    pred, target = torch.randn(2, 4, 32), torch.randn(2, 4, 32)
+    mask = torch.zeros(2, 4, 32, dtype=torch.bool)
+    mask[0, :, :30], mask[1, :, :4] = True, True
+    err = (pred - target) ** 2
+    hand, arm = err[0, :, :30].mean(), err[1, :, :4].mean()
+    torch.testing.assert_close(action_mse(pred, target, mask), (hand + arm) / 2)
+    assert not torch.allclose(masked_mse(pred, target, mask), (hand + arm) / 2)
+    mask[1, 3] = False   # the arm's last step masked (action_trim_end): its 3 steps against the hand's 4
+    arm = err[1, :3, :4].mean()
+    torch.testing.assert_close(action_mse(pred, target, mask), (4 * hand + 3 * arm) / 7)
+    w = torch.tensor([2.0, 1.0])   # with per-sample weights, as masked_mse's
+    torch.testing.assert_close(action_mse(pred, target, mask, w), (2 * 4 * hand + 3 * arm) / 11)
+    # one embodiment: the mean over elements, as before
+    full = torch.ones(2, 4, 32, dtype=torch.bool)
+    torch.testing.assert_close(action_mse(pred, target, full), masked_mse(pred, target, full))
+    assert action_mse(pred, target, torch.zeros_like(full)) == 0
 
 
 def test_a_keyframe_run_feeds_each_batch_its_weights_and_records_them(data, tmp_path):
