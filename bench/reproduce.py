@@ -1,12 +1,15 @@
 """The paper's claims in miniature on DustBench; results into bench/REPRODUCTION.md, every number computed here.
 
-  python bench/reproduce.py [--out out/reproduce] [--seeds 3] [--steps 1500] [--episodes 10] [--rows main,...]
+  python bench/reproduce.py [--out DIR] [--base CONFIG] [--seeds 3] [--steps N] [--episodes 10] [--rows ...]
 
-Same data and training budget (steps, batch, preset `small`) for every row; each row is trained
-with --seeds seeds; success rates are the mean over seeds with a 95% t-interval. Resumable: a
-finished run or evaluation is skipped, so the tables accumulate over several invocations, and
-REPRODUCTION.md is rewritten after every row of every seed with what has finished;
-`--report-only` gathers every finished run under OUT without training or evaluating anything.
+Every row trains the recipe of --base (default: the demo's finetune, pipelines/configs/demo_joint.toml; its data
+entries and init_from are replaced by each row's), with the same data and training budget (steps, batch, preset)
+for every row. Where the base draws an entry's first steps again (a `starts` entry), every row's entry of a dataset
+with actions gets its own twin at the same weight. `--base bench/configs/joint_v1.toml` trains the recipe of the
+reproduction before 2026-12-22. Each row is trained with --seeds seeds; success rates are the mean over seeds
+with a 95% t-interval. Resumable: a finished run or evaluation is skipped, so the tables accumulate over several
+invocations, and REPRODUCTION.md is rewritten after every row of every seed with what has finished; `--report-only`
+gathers every finished run under OUT without training or evaluating anything.
 
 Rows (paper tables in brackets):
   main        dust vs groot_dit vs flare, trained on the robot demos                 [Tables 1-3]
@@ -37,7 +40,7 @@ sys.path.insert(0, str(REPO))
 
 from pipelines.demo import FULL, QUICK, ROBOT, Source, prepare, sources  # noqa: E402
 
-BASE = REPO / "bench" / "configs" / "joint_v1.toml"   # every row's base (the demo's finetune until 2026-12-22)
+BASE = REPO / "pipelines" / "configs" / "demo_joint.toml"   # every row's base: the demo's finetune recipe
 
 ROWS = ("main", "ablation", "scaling", "pretrain", "joint", "joint_matched", "zero_vision", "noise_mse")
 FEW = 5                                    # demos per task for the few-demo rows
@@ -66,14 +69,25 @@ def t95(values: list[float]) -> tuple[float, float]:
 
 
 class Repro:
-    def __init__(self, out: Path, seeds: int, steps: int, episodes: int, workers: int, quick: bool = False,
-                 collect: bool = False):
-        self.out, self.seeds, self.steps, self.episodes, self.workers = out, list(range(seeds)), steps, episodes, workers
+    def __init__(self, out: Path, seeds: int, steps: int | None, episodes: int, workers: int, quick: bool = False,
+                 collect: bool = False, base: Path = BASE):
+        self.out, self.seeds, self.episodes, self.workers = out, list(range(seeds)), episodes, workers
         self.collect = collect   # only gather what earlier runs finished: no data, training or evaluation
         self.sizes = QUICK if quick else FULL
-        self.base = tomllib.loads(BASE.read_text())
+        self.base = tomllib.loads(base.read_text())
+        # the base's first-steps entry, if any: each row's entries with actions get one of theirs
+        self.starts = next((int(d["starts"]) for d in self.base.get("data", []) if d.get("starts")), 0)
+        self.base = {k: v for k, v in self.base.items() if k not in ("data", "init_from", "out")}
+        self.steps = steps or self.base["steps"]
         if quick:
             self.base.update(preset="tiny", batch_size=8, num_workers=1)
+
+    def entries(self, *mix: tuple[Path, float], actions: bool = True) -> list[dict]:
+        """A row's mixture: (dataset, weight) -> data entries, each with its first-steps twin (the base's `starts`)
+        at the same weight where it has actions."""
+        twin = self.starts and actions
+        return [e for path, w in mix for e in ({"path": str(path), "weight": w},
+                                                *([{"path": str(path), "starts": self.starts, "weight": w}] if twin else []))]
 
     def data(self) -> dict[str, Path]:
         s = self.sizes
@@ -125,7 +139,9 @@ class Repro:
 
         from dust_model import DustConfig, build
         from pipelines import checkpoint
-        from pipelines.data import MixtureSpec, make_loader
+        from pipelines.config import TrainConfig
+        from pipelines.data import make_loader
+        from pipelines.train import mixture_spec
 
         if run is None:
             return None
@@ -138,10 +154,13 @@ class Repro:
         meta = checkpoint.load_meta(ckpt)
         model = build(meta["model"], DustConfig.from_dict(meta["model_config"])).eval()
         model.load_state_dict(checkpoint.load_weights(ckpt))
-        c = meta["config"]
-        spec = MixtureSpec.from_config([{"path": str(held_out)}], vision_grid=c["vision_grid"],
-                                       max_text_tokens=c["max_text_tokens"], cameras=c["cameras"],
-                                       max_state_dim=c["max_state_dim"], max_action_dim=c["max_action_dim"])
+        cfg = TrainConfig(**meta["config"])   # the run's own layout: its frames, pixels, chunk frame and trim
+        cfg.frame_shift = 0                    # held-out frames as the policy sees them, not augmented
+        if cfg.action_frame == "relative":
+            from diagnose import ensure_relative_stats
+
+            ensure_relative_stats(held_out)
+        spec = mixture_spec(cfg, [{"path": str(held_out)}])
         batches = [b for _, b in zip(range(8), make_loader(spec, 64, num_workers=0, seed=123))]
         out = {}
         for level in NOISE_LEVELS:
@@ -162,7 +181,7 @@ class Repro:
         A seed enters a table only with every entry of that table, so a table's rows share their seeds.
         """
         data = self.data()
-        robot, few = [{"path": str(data["robot"])}], [{"path": str(data["robot_few"])}]
+        robot, few = self.entries((data["robot"], 1.0)), self.entries((data["robot_few"], 1.0))
         res: dict = {r: {} for r in rows}
 
         def add(row: str, entries: dict) -> None:
@@ -186,13 +205,14 @@ class Repro:
                 add("zero_vision", {"default (4 vision steps)": self.eval(dust, "default"),
                                     "zero vision steps": self.eval(dust, "zero-vision", zero_vision=True)})
             if "pretrain" in rows:
-                pre = self.train("pretrain-video", seed, [{"path": str(data["video"])}], stage="pretrain")
+                pre = self.train("pretrain-video", seed, self.entries((data["video"], 1.0), actions=False),
+                                 stage="pretrain")
                 add("pretrain", {
                     "video pretrain + few demos":
                         self.eval(self.train("dust-few-pretrained", seed, few, init_from=pre and str(pre)), "default"),
                     "few demos alone": self.eval(self.train("dust-few", seed, few), "default")})
-            mix = [{"path": str(data["robot"]), "weight": 2.0}, {"path": str(data["arm"]), "weight": 1.0},
-                   {"path": str(data["human"]), "weight": 1.0}]   # the robot is half of each batch
+            # the robot is half of each batch
+            mix = self.entries((data["robot"], 2.0), (data["arm"], 1.0), (data["human"], 1.0))
             if "joint" in rows:
                 add("joint", {"robot alone": self.eval(dust, "default"),
                               "robot + arm + human": self.eval(self.train("dust-joint", seed, mix), "default")})
@@ -214,7 +234,9 @@ class Repro:
 def markdown(res: dict, meta: dict) -> str:
     lines = ["# DustBench reproduction of the paper's claims", "",
              f"Written by `bench/reproduce.py` on {time.strftime('%Y-%m-%d')} ({meta['cpu']}); every number below "
-             f"comes from its runs. Training: preset `{meta['preset']}`, {meta['steps']} steps, batch {meta['batch']}, "
+             f"comes from its runs. Training: the recipe of `{meta['base']}` (every row's mixture with its entries' "
+             f"first-steps twins where the recipe has one), preset `{meta['preset']}`, {meta['steps']} steps, "
+             f"batch {meta['batch']}, "
              f"lr {meta['lr']}, the same data "
              f"for every row of a table; evaluation: {meta['episodes']} episodes per task x {meta['tasks']} tasks of "
              f"`dustbench_cartesian`, N_A = 4, exec horizon 4. Cells: mean success (%) over seeds "
@@ -270,10 +292,13 @@ def markdown(res: dict, meta: dict) -> str:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", type=Path, default=REPO / "out" / "reproduce",
-                   help="runs and data (default %(default)s; `--out out/demo` reuses the demo's recorded data)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="runs and data (default out/reproduce-<the base's name>; `--out out/demo` reuses the demo's "
+                        "recorded data)")
+    p.add_argument("--base", type=Path, default=BASE,
+                   help="the training config every row starts from (default %(default)s)")
     p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--steps", type=int, default=None, help="per run (default: the base's)")
     p.add_argument("--episodes", type=int, default=10, help="per task")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--rows", default=",".join(ROWS), help="comma-separated subset of " + ", ".join(ROWS))
@@ -290,7 +315,9 @@ def main() -> int:
     sys.path.insert(0, str(REPO / "bench"))
     from report import cpu_model
 
-    meta = {"cpu": cpu_model(), "steps": args.steps, "episodes": args.episodes,
+    args.out = args.out or REPO / "out" / f"reproduce-{args.base.stem}"
+    meta = {"cpu": cpu_model(), "base": str(args.base.resolve().relative_to(REPO)) if args.base.resolve().is_relative_to(REPO)
+            else str(args.base), "episodes": args.episodes,
             "tasks": len((QUICK if args.quick else FULL).tasks)}
 
     def write(res: dict) -> None:
@@ -299,8 +326,8 @@ def main() -> int:
         print(f"\nwrote {args.report}", flush=True)
 
     args.out.mkdir(parents=True, exist_ok=True)
-    repro = Repro(args.out, args.seeds, args.steps, args.episodes, args.workers, args.quick, args.report_only)
-    meta.update(preset=repro.base["preset"], batch=repro.base["batch_size"], lr=repro.base["lr"])
+    repro = Repro(args.out, args.seeds, args.steps, args.episodes, args.workers, args.quick, args.report_only, args.base)
+    meta.update(preset=repro.base["preset"], batch=repro.base["batch_size"], lr=repro.base["lr"], steps=repro.steps)
     write(repro.run(rows, write if not args.report_only else lambda res: None))
     return 0
 
