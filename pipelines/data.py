@@ -76,7 +76,7 @@ VLM_CONDITIONS = ("vlm", "vlm_live")
 SCENE_MEMBER = "privileged.npy"
 COND_MEMBER = "cond.npy"
 DEFAULT_SHUFFLE = 1000
-ENTRY_KEYS = {"path", "weight", "shards", "starts"}
+ENTRY_KEYS = {"path", "weight", "shards", "starts", "actions"}
 # What makes two datasets' embeddings one space: the tower's weights and output, and the text model's.
 VISION_KEYS = ("name", "weights_sha256", "dim", "pooling", "tokens", "input_size")
 
@@ -118,6 +118,7 @@ class _Source:
     datasets: list[_Dataset]
     weight: float
     starts: int = 0   # > 0: only each episode's first `starts` samples (t < starts) are drawn
+    actions: bool = True   # False: its samples' actions leave the batch (masked): the world-model loss only
 
     def shard_sizes(self) -> list[tuple[_Dataset, int, int]]:
         """(dataset, shard, samples this source draws from it), from the manifests alone: with `starts`, each
@@ -152,13 +153,16 @@ class MixtureSpec:
                     action_frame: str = "absolute", pixels: tuple[int, int] | None = None,
                     shift: int = 0, trim_end: int = 0) -> "MixtureSpec":
         """entries: [{"path": dir or [dirs], "weight": w (default 1), "shards": [urls] (optional),
-        "starts": n (optional)}, ...].
+        "starts": n (optional), "actions": false (optional)}, ...].
 
         An entry's datasets share its weight (their shards are pooled). `shards` replaces one dataset's
         shard files by URLs webdataset opens (`pipe:...`, `file:...`), one per manifest shard, in order.
         `starts = n` draws only each episode's first n samples (t < n): listed beside the same datasets' whole
         entry, it oversamples the steps where a policy makes its choice (which object the instruction names)
         with more samples rather than a louder loss (`start_weight`).
+        `actions = false` masks the entry's actions out of every batch: its samples train the world model (and
+        the condition's reading of their frames) as action-free video does, and no action loss; e.g. a human
+        hand's recordings, whose retargeted actions are another embodiment's.
         cameras: which cameras' tokens enter the condition (default: every camera with tokens).
         condition: "embedded" reads `.emb.npy`; "live" runs the tower `vision` (a load_vision spec) on
         the JPEGs in the loader; "privileged" reads each sample's ground-truth scene tokens
@@ -261,7 +265,9 @@ class MixtureSpec:
     def fingerprint(self) -> str:
         """Identifies the stream's inputs: shard contents, weights, k, layout, condition and embedder."""
         # a source drawing episode starts only has a third element (the fingerprints of other mixtures stay)
-        desc = {"sources": [[[d.sha256 for d in s.datasets], s.weight, *([s.starts] if s.starts else [])]
+        # and one without actions a fourth
+        desc = {"sources": [[[d.sha256 for d in s.datasets], s.weight,
+                             *([s.starts] if s.starts or not s.actions else []), *([] if s.actions else [False])]
                             for s in self.sources], "k": self.k,
                 "dims": [self.state_dim, self.action_dim], "layout": self.layout.to_dict(), "condition": self.condition,
                 "embedder": _embedder_key(self.embedder)}
@@ -292,7 +298,10 @@ def _source(i: int, entry: dict, condition: str) -> _Source:
     if isinstance(starts, bool) or not isinstance(starts, int) or starts < 0:
         raise LoaderError(f"mixture entry {i} ({paths[0]}): starts must be a whole number of control steps >= 0 "
                           f"(0: every sample), got {starts!r}")
-    source = _Source([_open(Path(p), entry.get("shards"), condition) for p in paths], weight, starts)
+    actions = entry.get("actions", True)
+    if not isinstance(actions, bool):
+        raise LoaderError(f"mixture entry {i} ({paths[0]}): actions must be true or false, got {actions!r}")
+    source = _Source([_open(Path(p), entry.get("shards"), condition) for p in paths], weight, starts, actions)
     if starts and not sum(n for _, _, n in source.shard_sizes()):
         raise LoaderError(f"mixture entry {i} ({paths[0]}): starts={starts} draws episode starts, and its manifests "
                           f"list no episodes")
@@ -829,7 +838,8 @@ class MixtureStream(IterableDataset):
             for i, stream in enumerate(streams):
                 where = np.flatnonzero(src == i)
                 if len(where):
-                    picks += [(p, rows, where[at]) for p, rows, at in stream.take(len(where))]
+                    actions = self.spec.sources[i].actions
+                    picks += [(p, rows, where[at], actions) for p, rows, at in stream.take(len(where))]
             # the augmentation's own stream, keyed by the batch index: the source draws above stay replayable
             yield self._collate(picks, np.random.default_rng([self.seed, 1, self.rank, index]))
             index += workers
@@ -854,7 +864,7 @@ class MixtureStream(IterableDataset):
         scene = np.zeros((b, lay.tokens, lay.dim), np.float32) if lay.scene is not None else None
         vlm = [None] * b if lay.vlm is not None else None
         pixels = np.zeros((b, len(lay.cameras), lay.pixels[0], lay.pixels[0], 3), np.uint8) if lay.pixels else None
-        for part, rows, where in picks:
+        for part, rows, where, actions in picks:
             if scene is not None:
                 scene[where] = part.scene[rows]
             if vlm is not None:
@@ -870,6 +880,8 @@ class MixtureStream(IterableDataset):
             text_mask[where] = part.text_mask[part.text_row[rows]]
             for name in ("state", "state_mask", "action", "action_mask", "embodiment"):
                 out[name][where] = getattr(part, name)[rows]
+            if not actions:   # the entry's `actions = false`
+                out["action"][where], out["action_mask"][where] = 0, False
             out["t"][where] = part.t[rows]   # the control step within its episode
             out["future"][where] = part.target[part.future[rows]]
             out["future_mask"][where] = True

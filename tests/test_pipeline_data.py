@@ -302,6 +302,28 @@ def test_a_starts_entry_draws_each_episodes_first_steps_with_their_own_pairs(dat
             MixtureSpec.from_config([{"path": str(data.six), "starts": bad}])
 
 
+def test_an_entry_without_actions_keeps_its_frames_and_future_and_masks_its_actions(data):
+    spec = MixtureSpec.from_config([{"path": str(data.franka)}, {"path": str(data.widowx), "actions": False}],
+                                   vision_grid=4)
+    plain = MixtureSpec.from_config([{"path": str(data.franka)}, {"path": str(data.widowx)}], vision_grid=4)
+    assert spec.fingerprint != plain.fingerprint
+    assert spec.info()["embodiments"] == plain.info()["embodiments"]   # its embodiment keeps its slot and stats
+    seen = Counter()
+    for b, p in zip(take(spec, 4, batch_size=16), take(plain, 4, batch_size=16), strict=True):
+        assert b["keys"] == p["keys"]   # the same draws: only the widowx samples' actions leave
+        for i, e in enumerate(b["embodiment"].tolist()):
+            seen[e] += 1
+            if e == 2:   # widowx: no action, its state, frames and future as before
+                assert not b["action"][i].any() and not b["action_mask"][i].any() and p["action_mask"][i].any()
+            else:
+                assert torch.equal(b["action"][i], p["action"][i]) and torch.equal(b["action_mask"][i], p["action_mask"][i])
+            for k in ("state", "state_mask", "cond", "cond_mask", "future", "future_mask"):
+                assert torch.equal(b[k][i], p[k][i])
+    assert set(seen) == {1, 2}
+    with pytest.raises(LoaderError, match="actions must be true or false"):
+        MixtureSpec.from_config([{"path": str(data.franka), "actions": "no"}])
+
+
 def test_action_trim_end_masks_each_episodes_last_steps_out_of_every_chunk(data):
     whole = MixtureSpec.from_config([{"path": str(data.six)}], vision_grid=4)
     trimmed = MixtureSpec.from_config([{"path": str(data.six)}], vision_grid=4, trim_end=3)
