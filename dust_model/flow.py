@@ -27,9 +27,9 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
                weight: torch.Tensor | None = None) -> torch.Tensor:
     """Mean squared error over the True elements of mask (broadcast to pred); 0 when there are none. With
     `weight` [B], a per-sample weighted mean (the batch's keyframe weights)."""
-    mask = mask.expand_as(pred).to(pred.dtype)
+    mask = mask.expand_as(pred).float()   # float32 sums, also under bf16 autocast
     if weight is not None:
-        mask = mask * weight.to(pred.dtype).view(-1, *[1] * (pred.dim() - 1))
+        mask = mask * weight.float().view(-1, *[1] * (pred.dim() - 1))
         return ((pred.float() - target.float()) ** 2 * mask).sum() / mask.sum().clamp(min=1e-6)
     return ((pred.float() - target.float()) ** 2 * mask).sum() / mask.sum().clamp(min=1)
 
@@ -41,8 +41,8 @@ def action_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
     weights are each embodiment's share of the loss. (A mean over elements gives a sample of a 30-dim human hand
     7.5 times the weight of a 4-dim arm's; within one embodiment the two are the same.) `weight` [B] as masked_mse's."""
     mask = mask.expand_as(pred)
-    per = 1 / mask.any(1).sum(-1).clamp(min=1).to(pred.dtype)   # [B]
-    return masked_mse(pred, target, mask, per if weight is None else per * weight.to(pred.dtype))
+    per = 1 / mask.any(1).sum(-1).clamp(min=1).float()   # [B]
+    return masked_mse(pred, target, mask, per if weight is None else per * weight.float())
 
 
 def has_action(batch: dict) -> torch.Tensor:
