@@ -264,11 +264,7 @@ class MixtureSpec:
     @property
     def fingerprint(self) -> str:
         """Identifies the stream's inputs: shard contents, weights, k, layout, condition and embedder."""
-        # a source drawing episode starts only has a third element (the fingerprints of other mixtures stay)
-        # and one without actions a fourth
-        desc = {"sources": [[[d.sha256 for d in s.datasets], s.weight,
-                             *([s.starts] if s.starts or not s.actions else []), *([] if s.actions else [False])]
-                            for s in self.sources], "k": self.k,
+        desc = {"sources": [_source_key(s) for s in self.sources], "k": self.k,
                 "dims": [self.state_dim, self.action_dim], "layout": self.layout.to_dict(), "condition": self.condition,
                 "embedder": _embedder_key(self.embedder)}
         if any(self.normalizer.relative(n) for n in self.normalizer.embodiments
@@ -283,6 +279,17 @@ class MixtureSpec:
 
             desc["vlm"] = match_key(self.vlm)
         return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()
+
+
+def _source_key(s: _Source) -> list:
+    """A source in the mixture's fingerprint: only one drawing episode starts has a third element (its starts), and
+    only one without actions a fourth (False), so the fingerprints of other mixtures stay what they were."""
+    key = [[d.sha256 for d in s.datasets], s.weight]
+    if s.starts or not s.actions:
+        key.append(s.starts)
+    if not s.actions:
+        key.append(False)
+    return key
 
 
 def _source(i: int, entry: dict, condition: str) -> _Source:

@@ -308,18 +308,18 @@ def test_an_entry_without_actions_keeps_its_frames_and_future_and_masks_its_acti
     plain = MixtureSpec.from_config([{"path": str(data.franka)}, {"path": str(data.widowx)}], vision_grid=4)
     assert spec.fingerprint != plain.fingerprint
     assert spec.info()["embodiments"] == plain.info()["embodiments"]   # its embodiment keeps its slot and stats
-    seen = Counter()
+    widowx, seen = spec.info()["embodiments"]["widowx_bridge"]["id"], Counter()
     for b, p in zip(take(spec, 4, batch_size=16), take(plain, 4, batch_size=16), strict=True):
         assert b["keys"] == p["keys"]   # the same draws: only the widowx samples' actions leave
         for i, e in enumerate(b["embodiment"].tolist()):
             seen[e] += 1
-            if e == 2:   # widowx: no action, its state, frames and future as before
+            if e == widowx:   # no action; its state, frames and future as before
                 assert not b["action"][i].any() and not b["action_mask"][i].any() and p["action_mask"][i].any()
             else:
                 assert torch.equal(b["action"][i], p["action"][i]) and torch.equal(b["action_mask"][i], p["action_mask"][i])
             for k in ("state", "state_mask", "cond", "cond_mask", "future", "future_mask"):
                 assert torch.equal(b[k][i], p[k][i])
-    assert set(seen) == {1, 2}
+    assert len(seen) == 2 and widowx in seen   # both entries drawn
     with pytest.raises(LoaderError, match="actions must be true or false"):
         MixtureSpec.from_config([{"path": str(data.franka), "actions": "no"}])
 
