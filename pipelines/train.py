@@ -179,6 +179,8 @@ class Trainer:
             data_state = self._resume(found[-1])
         elif cfg.init_from:
             self._init_from(cfg.init_from)
+            if self.ema is not None:   # the average starts from the loaded weights, not the random ones
+                self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         self.whitening = None
         if self.model_cfg.cond_whiten:
             if resume and found:

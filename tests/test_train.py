@@ -192,6 +192,17 @@ def test_the_loader_workers_end_with_fit(data, tmp_path):
     assert set(multiprocessing.active_children()) <= before   # while the trainer is still referenced
 
 
+def test_an_init_from_run_starts_its_ema_from_the_loaded_weights(data, tmp_path):
+    cams = {"cameras": ["side", "wrist", "image"]}   # one layout for both stages
+    pre = config(tmp_path / "pre", [data.video], stage="pretrain", steps=2, **cams)
+    Trainer(pre).fit()
+    trainer = Trainer(config(tmp_path / "ft", [data.franka], init_from=pre.out, ema=0.999, steps=2, **cams))
+    for k, v in trainer.model.state_dict().items():
+        torch.testing.assert_close(trainer.ema[k], v, rtol=0, atol=0)
+    pretrained = checkpoint.load_weights(checkpoint.resolve(pre.out))
+    assert torch.equal(trainer.ema["mmdit.0.ff.0.0.weight"], pretrained["mmdit.0.ff.0.0.weight"])
+
+
 def test_the_ema_forgets_the_initialization_at_the_warmed_up_rate(data, tmp_path):
     trainer = Trainer(config(tmp_path, [data.franka], ema=0.999, steps=3))
     init = {k: v.clone() for k, v in trainer.model.state_dict().items()}
