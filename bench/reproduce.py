@@ -2,7 +2,7 @@
 
   python bench/reproduce.py [--out DIR] [--base CONFIG] [--seeds 3] [--steps N] [--episodes 10] [--rows ...]
 
-Every row trains the recipe of --base (default: the demo's finetune, pipelines/configs/demo_joint.toml; its data
+Every row trains the recipe of --base (default: the demo's run, pipelines/configs/demo_joint.toml; its data
 entries and init_from are replaced by each row's), with the same data and training budget (steps, batch, preset)
 for every row. Where the base draws an entry's first steps again (a `starts` entry), every row's entry of a dataset
 with actions gets its own twin at the same weight. `--base bench/configs/joint_v1.toml` trains the recipe of the
@@ -40,7 +40,7 @@ sys.path.insert(0, str(REPO))
 
 from pipelines.demo import FULL, QUICK, ROBOT, Source, prepare, sources  # noqa: E402
 
-BASE = REPO / "pipelines" / "configs" / "demo_joint.toml"   # every row's base: the demo's finetune recipe
+BASE = REPO / "pipelines" / "configs" / "demo_joint.toml"   # every row's base: the demo's recipe
 
 ROWS = ("main", "ablation", "scaling", "pretrain", "joint", "joint_matched", "zero_vision", "noise_mse")
 FEW = 5                                    # demos per task for the few-demo rows

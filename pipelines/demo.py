@@ -4,7 +4,9 @@
               as MP4, and a simulated human hand doing the tasks as EgoDex HDF5 + MP4
   2. convert  each with its converter (`dustdata convert mcap | video | egodex`), then validate
   3. stats + embed (the offline tiny tower) + validate
-  4. train    world-model pretraining on the video, then finetuning on the robot + human mixture
+  4. train    one joint run from scratch on the robot + human-hand mixture (the hand as action-free
+              video); the arm's video is recorded and converted, but neither a video-pretrained start
+              nor the video as a mixture entry helped this policy (note 74), so it is not trained on
   5. eval     closed loop on DustBench through `Policy.act`
   6. report   DIR/report.md: the success table, the loss curves, a contact sheet
 
@@ -28,7 +30,6 @@ from dustdata.sim.dustbench import cli as bench_cli
 from pipelines.machine import cpu_model
 
 ROBOT, VIDEO_ROBOT = "dustbench_cartesian", "dustbench_arm"
-CAMERAS = ["side", "wrist", "ego_view"]   # the condition layout of every stage, so the pretrained head fits
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,6 @@ class Sizes:
     video_episodes: int
     human_episodes: int
     preset: str
-    pretrain_steps: int
     finetune_steps: int
     batch_size: int
     eval_episodes: int           # per task
@@ -46,9 +46,9 @@ class Sizes:
 
 
 FULL = Sizes(tuple(TASKS), robot_episodes=200, video_episodes=25, human_episodes=10, preset="small",
-             pretrain_steps=300, finetune_steps=3000, batch_size=32, eval_episodes=10)
+             finetune_steps=3000, batch_size=32, eval_episodes=10)
 QUICK = Sizes(("press_button", "open_drawer"), robot_episodes=2, video_episodes=2, human_episodes=1, preset="tiny",
-              pretrain_steps=4, finetune_steps=6, batch_size=8, eval_episodes=1)
+              finetune_steps=6, batch_size=8, eval_episodes=1)
 
 
 def step(argv: list[str], fn=dustdata) -> None:
@@ -113,20 +113,20 @@ CONFIGS = Path(__file__).parent / "configs"
 
 
 def train(out: Path, s: Sizes, data: dict[str, Path]) -> dict[str, Path]:
-    """The shipped demo configs (pipelines/configs/demo_*.toml), pointed at this demo's folders and sizes."""
-    runs = {"pretrain": out / "runs" / "pretrain", "finetune": out / "runs" / "finetune"}
-    sizes = [f"preset={s.preset!r}", f"batch_size={s.batch_size}", f"num_workers={min(s.workers, 2)}"]
-    if s is QUICK:
-        sizes += ["log_every=2"]
-    jobs = [("demo_pretrain.toml", "pretrain", s.pretrain_steps, [f"data.0.path={str(data['video'])!r}"]),
-            ("demo_joint.toml", "finetune", s.finetune_steps,
-             [f"init_from={str(runs['pretrain'])!r}", f"data.0.path={str(data['robot'])!r}",
-              f"data.1.path={str(data['human'])!r}", f"data.2.path={str(data['robot'])!r}"])]
-    for config, name, steps, paths in jobs:
-        if not (runs[name] / "summary.json").exists():
-            sets = [f"out={str(runs[name])!r}", f"steps={steps}", *sizes, *paths]
-            step(["train", str(CONFIGS / config), "--resume", *[a for x in sets for a in ("--set", x)]])
-    return runs
+    """The shipped demo config (pipelines/configs/demo_joint.toml), pointed at this demo's folders and sizes.
+
+    One run from scratch. The video-only pretraining stage (demo_pretrain.toml, `init_from`) stays a
+    real option for a user's rig, but on this data its start cost the policy more than half its
+    successes, and the video as an action-free mixture entry took it to 0 (bench/diagnosis_notes.md
+    note 74), so the demo's video is converted and validated and not trained on."""
+    run = out / "runs" / "finetune"
+    if not (run / "summary.json").exists():
+        sets = [f"out={str(run)!r}", f"steps={s.finetune_steps}", f"preset={s.preset!r}", f"batch_size={s.batch_size}",
+                f"num_workers={min(s.workers, 2)}", f"data.0.path={str(data['robot'])!r}",
+                f"data.1.path={str(data['human'])!r}", f"data.2.path={str(data['robot'])!r}",
+                *(["log_every=2"] if s is QUICK else [])]
+        step(["train", str(CONFIGS / "demo_joint.toml"), "--resume", *[a for x in sets for a in ("--set", x)]])
+    return {"finetune": run}
 
 
 def evaluate(out: Path, s: Sizes, run: Path) -> dict:

@@ -22,11 +22,14 @@ def test_quick_demo_runs_every_stage(tmp_path):
         assert main(["validate", str(data)]) == 0
         manifest = json.loads((data / "manifest.json").read_text())
         assert list(manifest["embodiments"]) == [embodiment] and manifest["embedder"]["backend"] == "tiny"
-    for run, stage in (("pretrain", "pretrain"), ("finetune", "finetune")):
-        meta = checkpoint.load_meta(checkpoint.resolve(out / "runs" / run))
-        assert meta["stage"] == stage and (out / "runs" / run / "loss.png").stat().st_size > 0
-    rows = [json.loads(x) for x in (out / "runs" / "pretrain" / "metrics.jsonl").read_text().splitlines()]
-    assert all(r["loss_action"] == 0 and r["loss_wm"] > 0 for r in rows)
+    run = out / "runs" / "finetune"
+    meta = checkpoint.load_meta(checkpoint.resolve(run))
+    assert meta["stage"] == "finetune" and (run / "loss.png").stat().st_size > 0
+    assert not (out / "runs" / "pretrain").exists()   # one run from scratch (note 74)
+    mixture = [e["path"] for e in json.loads((run / "run.json").read_text())["config"]["data"]]
+    assert mixture == [str(out / "data" / n) for n in ("robot", "human", "robot")]
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["loss_action"] > 0 and r["loss_wm"] > 0 for r in rows)
     results = json.loads((out / "eval" / "results.json").read_text())
     episodes = [e for s in results["settings"] for e in s["episodes"]]
     assert episodes and all(e["steps"] > 0 for e in episodes)
