@@ -117,7 +117,7 @@ def train(out: Path, s: Sizes, data: dict[str, Path]) -> dict[str, Path]:
 
     One run from scratch. The video-only pretraining stage (demo_pretrain.toml, `init_from`) stays a
     real option for a user's rig, but on this data its start cost the policy more than half its
-    successes, and the video as an action-free mixture entry took it to 0 (bench/diagnosis_notes.md
+    successes, and the video as an action-free mixture entry took it to 0-10% (bench/diagnosis_notes.md
     note 74), so the demo's video is converted and validated and not trained on."""
     run = out / "runs" / "finetune"
     if not (run / "summary.json").exists():
