@@ -169,7 +169,7 @@ class Trainer:
         self.opt = torch.optim.AdamW(param_groups(self.model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas),
                                      eps=cfg.eps)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, cosine_with_warmup(cfg.steps, cfg.warmup))
-        self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()} if cfg.ema > 0 else None
+        self.ema = {} if cfg.ema > 0 else None   # the weight average: resumed, or taken below from the start weights
         found = checkpoint.checkpoints(self.out)
         if found and not resume:
             raise ConfigError(f"{self.out}: holds checkpoints already; pass --resume to continue that run, "
@@ -179,16 +179,15 @@ class Trainer:
             data_state = self._resume(found[-1])
         elif cfg.init_from:
             self._init_from(cfg.init_from)
-            if self.ema is not None:   # the average starts from the loaded weights, not the random ones
-                self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         self.whitening = None
         if self.model_cfg.cond_whiten:
             if resume and found:
                 self.whitening = checkpoint.load_meta(found[-1]).get("whitening")
             elif not cfg.init_from:   # an init_from run keeps its source's fitted whitening with its weights
                 self.whitening = self._fit_whitening(info["layout"], scene_features)
-                if self.ema is not None:   # the average starts from the fitted buffers, not the identity
-                    self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        if self.ema is not None and not (resume and found):
+            # from the weights training starts from: loaded (init_from) and with fitted buffers, not the random init
+            self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         self.loader = make_loader(self.spec, cfg.batch_size, num_workers=cfg.num_workers, seed=cfg.seed,
                                   rank=self.rank, world_size=self.world, shuffle=cfg.shuffle, resume=data_state)
         self.loss_module = LossModule(self.model)
