@@ -1,0 +1,215 @@
+"""The demo's config and its one-change variants, trained and evaluated on the demo's recorded data.
+
+  python bench/demo_arms.py --data out/demo/data --out out/demo_arms --arms demo,robot --seeds 0,1
+  python bench/demo_arms.py --out out/demo_arms --report-only
+
+`make demo` trains one config (pipelines/configs/demo_joint.toml) on one seed. Whether a change to its
+mixture helps the policy is a comparison of closed-loop success between arms on the same recorded data,
+over several seeds, with each arm one change away from the demo's config (ARMS below). Each (arm, seed)
+trains with `dustdata train` (the config is written beside the run as config.toml) and is evaluated with
+`dustdata eval` on the demo's tasks and episodes; finished runs and evaluations are kept, so a re-run
+resumes. Out: DIR/summary.json and DIR/summary.md (per-task successes per seed, each arm's pooled success
+with its 95% Wilson interval, its training time and its training action loss), and the JSON on stdout.
+--data is the demo's `out/demo/data` (`python -m pipelines.demo` records it; robot, human, video).
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = REPO / "pipelines" / "configs" / "demo_joint.toml"
+
+
+def entries(raw: dict, path_end: str) -> list[dict]:
+    return [e for e in raw["data"] if e["path"].rstrip("/").endswith(path_end)]
+
+
+def robot_only(raw: dict) -> dict:
+    """Without the hand's action-free entry; the starts entry keeps half of every batch."""
+    raw["data"] = [e for e in raw["data"] if not e["path"].rstrip("/").endswith("human")]
+    plain = [e for e in raw["data"] if "starts" not in e]
+    for e in raw["data"]:
+        if "starts" in e:
+            e["weight"] = sum(p["weight"] for p in plain)
+    return raw
+
+
+def with_video(raw: dict) -> dict:
+    """The arm's video as a fourth, action-free entry of weight 1."""
+    robot = entries(raw, "robot")[0]["path"]
+    raw["data"].append({"path": str(Path(robot).parent / "video"), "weight": 1.0, "actions": False})
+    return raw
+
+
+def action_rows_kept(raw: dict) -> dict:
+    """The hand's rows added to the batch instead of taking action rows' places: batch 36, the hand at 1/9
+    of it, so that the action rows stay 32 a batch on average (the demo: 28 of 32)."""
+    free = [e for e in raw["data"] if e.get("actions") is False]
+    acting = sum(e["weight"] for e in raw["data"] if e.get("actions") is not False)
+    raw["batch_size"] = 36
+    for e in free:
+        e["weight"] = acting / 8 / len(free)
+    return raw
+
+
+def robot_frames_free(raw: dict) -> dict:
+    """The hand's entry replaced by the robot's own episodes with their actions masked: the same share of
+    action-free rows, with frames of the robot's own scenes."""
+    robot = entries(raw, "robot")[0]["path"]
+    for e in raw["data"]:
+        if e["path"].rstrip("/").endswith("human"):
+            e["path"] = robot
+    return raw
+
+
+ARMS = {
+    "demo": ("the shipped config (pipelines/configs/demo_joint.toml)", lambda raw: raw),
+    "robot": (robot_only.__doc__, robot_only),
+    "video": (with_video.__doc__, with_video),
+    "b36": (action_rows_kept.__doc__, action_rows_kept),
+    "robot_free": (robot_frames_free.__doc__, robot_frames_free),
+}
+
+
+def arm_config(arm: str, data: Path, out: Path, seed: int) -> dict:
+    """The raw config dict of one arm: the demo's, pointed at `data`, with the arm's change."""
+    raw = tomllib.loads(CONFIG.read_text())
+    for e in raw["data"]:
+        e["path"] = str(data / Path(e["path"]).name)
+    raw = ARMS[arm][1](copy.deepcopy(raw))
+    raw.update(out=str(out), seed=seed)
+    return raw
+
+
+def toml_dump(raw: dict) -> str:
+    """A TOML file of a config dict (scalars, lists of scalars, one [arch] table, [[data]] entries)."""
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(v)
+    lines = [f"{k} = {value(v)}" for k, v in raw.items() if k not in ("arch", "data")]
+    if raw.get("arch"):
+        lines += ["", "[arch]", *[f"{k} = {value(v)}" for k, v in raw["arch"].items()]]
+    for e in raw.get("data", []):
+        lines += ["", "[[data]]", *[f"{k} = {value(v)}" for k, v in e.items()]]
+    return "\n".join(lines) + "\n"
+
+
+def final_action_loss(run: Path, fraction: float = 0.2) -> float | None:
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    vals = [r["loss_action"] for r in rows if "loss_action" in r]
+    tail = vals[int(len(vals) * (1 - fraction)):]
+    return round(sum(tail) / len(tail), 4) if tail else None
+
+
+def successes(results: dict) -> dict[str, tuple[int, int]]:
+    tasks = results["settings"][0]["tasks"]
+    return {t: (v["successes"], v["episodes"]) for t, v in tasks.items()}
+
+
+def summarize(out: Path, arms: list[str], seeds: list[int]) -> dict:
+    from pipelines.evaluate import wilson
+    res: dict = {"bench": "demo_arms", "arms": {}}
+    for arm in arms:
+        per_seed, total = {}, [0, 0]
+        for seed in seeds:
+            run = out / f"{arm}_s{seed}"
+            results = out / f"{arm}_s{seed}.eval" / "results.json"
+            if not results.exists():
+                continue
+            tasks = successes(json.loads(results.read_text()))
+            s, n = sum(v[0] for v in tasks.values()), sum(v[1] for v in tasks.values())
+            total = [total[0] + s, total[1] + n]
+            timing = json.loads((run / "timing.json").read_text()) if (run / "timing.json").exists() else {}
+            steps = sorted(json.loads(x)["step_time"] for x in (run / "metrics.jsonl").read_text().splitlines()
+                           if x.strip() and "step_time" in x)
+            per_seed[seed] = {"successes": s, "episodes": n, "tasks": {t: v[0] for t, v in tasks.items()},
+                              "train_s": timing.get("train_s"), "median_step_s": round(steps[len(steps) // 2], 3)
+                              if steps else None, "action_loss_last20": final_action_loss(run)}
+        if per_seed:
+            lo, hi = wilson(*total)
+            res["arms"][arm] = {"change": ARMS[arm][0].split("\n")[0] if arm in ARMS else arm, "seeds": per_seed,
+                                "pooled": {"successes": total[0], "episodes": total[1],
+                                           "rate": round(total[0] / total[1], 4), "ci95": [round(lo, 4), round(hi, 4)]}}
+    return res
+
+
+def markdown(res: dict, cpu: str) -> str:
+    lines = ["# The demo's config and its one-change variants (bench/demo_arms.py)", "",
+             f"CPU: {cpu}. Each row one seed: the successes of 10 episodes per task; the arm's pooled success "
+             "over its seeds with a 95% Wilson interval.", "",
+             "`train s` is the wall of the training command (of its last invocation, if it was resumed); `step s` the "
+             "median logged step.", "",
+             "| arm | seed | successes | per task | train s | step s | action loss (last 20%) |",
+             "|---|---|---|---|---|---|---|"]
+    for arm, a in res["arms"].items():
+        for seed, s in a["seeds"].items():
+            tasks = ", ".join(f"{t} {v}" for t, v in s["tasks"].items())
+            lines.append(f"| {arm} | {seed} | {s['successes']}/{s['episodes']} | {tasks} | {s['train_s']} | "
+                         f"{s['median_step_s']} | {s['action_loss_last20']} |")
+    lines += ["", "| arm | change | pooled success | 95% CI |", "|---|---|---|---|"]
+    for arm, a in res["arms"].items():
+        p = a["pooled"]
+        lines.append(f"| {arm} | {a['change']} | {p['successes']}/{p['episodes']} = {100 * p['rate']:.1f}% | "
+                     f"[{100 * p['ci95'][0]:.1f}, {100 * p['ci95'][1]:.1f}] |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, default=Path("out/demo/data"), help="the demo's recorded data (robot, human, video)")
+    p.add_argument("--out", type=Path, default=Path("out/demo_arms"))
+    p.add_argument("--arms", default="demo,robot", help=f"comma-separated, of: {', '.join(ARMS)}")
+    p.add_argument("--seeds", default="0,1")
+    p.add_argument("--tasks", default="pick_place_bowl,stack_cube,open_drawer,close_drawer,push_zone,press_button")
+    p.add_argument("--episodes", type=int, default=10, help="per task")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="passed to every `dustdata train`")
+    p.add_argument("--report-only", action="store_true", help="summarize what is there; train nothing")
+    args = p.parse_args()
+    arms, seeds = args.arms.split(","), [int(s) for s in args.seeds.split(",")]
+    unknown = [a for a in arms if a not in ARMS]
+    if unknown:
+        p.error(f"unknown arm(s) {', '.join(unknown)}; known: {', '.join(ARMS)}")
+    sys.path.insert(0, str(REPO))
+    from dustdata.cli import main as dustdata
+    from pipelines.machine import cpu_model
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    for arm in ([] if args.report_only else arms):
+        for seed in seeds:
+            run, ev = args.out / f"{arm}_s{seed}", args.out / f"{arm}_s{seed}.eval"
+            if not (run / "summary.json").exists():
+                run.mkdir(parents=True, exist_ok=True)
+                cfg = run.parent / f"{run.name}.toml"
+                cfg.write_text(toml_dump(arm_config(arm, args.data.resolve(), run, seed)))
+                t = time.time()
+                print(f"== {arm} seed {seed}: dustdata train {cfg}", file=sys.stderr, flush=True)
+                if dustdata(["train", str(cfg), "--resume", *[a for x in args.set for a in ("--set", x)]]):
+                    raise SystemExit(f"demo_arms: training {run} failed")
+                (run / "timing.json").write_text(json.dumps({"train_s": round(time.time() - t), "cpu": cpu_model()}))
+            if not (ev / "results.json").exists():
+                print(f"== {arm} seed {seed}: dustdata eval", file=sys.stderr, flush=True)
+                if dustdata(["eval", str(run), "--bench", "dustbench", "--embodiment", "dustbench_cartesian",
+                             "--tasks", args.tasks, "--episodes", str(args.episodes), "--workers", "2",
+                             "--out", str(ev), "--video", "0"]):
+                    raise SystemExit(f"demo_arms: evaluating {run} failed")
+    res = summarize(args.out, arms, seeds)
+    res["cpu"] = cpu_model()
+    (args.out / "summary.json").write_text(json.dumps(res, indent=1))
+    (args.out / "summary.md").write_text(markdown(res, res["cpu"]))
+    print(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""bench/demo_arms.py: each arm is the demo's config with one change, written as TOML the trainer reads back."""
+from __future__ import annotations
+
+import json
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from pipelines.config import load
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import demo_arms  # noqa: E402
+
+
+def shares(raw: dict) -> dict[str, float]:
+    total = sum(e["weight"] for e in raw["data"])
+    out: dict[str, float] = {}
+    for e in raw["data"]:
+        kind = ("starts" if "starts" in e else "free" if e.get("actions") is False else "acting")
+        out[kind] = out.get(kind, 0.0) + e["weight"] / total
+    return out
+
+
+@pytest.mark.parametrize("arm", list(demo_arms.ARMS))
+def test_every_arm_is_a_config_the_trainer_reads_back_unchanged(arm, tmp_path):
+    raw = demo_arms.arm_config(arm, tmp_path / "data", tmp_path / arm, seed=3)
+    text = demo_arms.toml_dump(raw)
+    assert tomllib.loads(text) == raw
+    cfg = load(base=tomllib.loads(text))
+    assert cfg.seed == 3 and cfg.out == str(tmp_path / arm)
+    assert all(Path(e["path"]).parent == tmp_path / "data" for e in cfg.data)
+
+
+def test_the_arms_change_what_their_docstrings_say(tmp_path):
+    demo = demo_arms.arm_config("demo", tmp_path, tmp_path / "r", 0)
+    robot = demo_arms.arm_config("robot", tmp_path, tmp_path / "r", 0)
+    assert not any(e["path"].endswith("human") for e in robot["data"])
+    assert shares(robot)["starts"] == pytest.approx(0.5) == shares(demo)["starts"]
+    video = demo_arms.arm_config("video", tmp_path, tmp_path / "r", 0)
+    assert video["data"][:-1] == demo["data"]
+    assert video["data"][-1] == {"path": str(tmp_path / "video"), "weight": 1.0, "actions": False}
+    b36 = demo_arms.arm_config("b36", tmp_path, tmp_path / "r", 0)
+    # 32 of 36 rows carry actions on average, as 32 of 32 would without the hand
+    assert b36["batch_size"] * (1 - shares(b36)["free"]) == pytest.approx(32)
+    free = demo_arms.arm_config("robot_free", tmp_path, tmp_path / "r", 0)
+    assert {e["path"] for e in free["data"]} == {str(tmp_path / "robot")}
+    assert [e.get("actions") for e in free["data"]] == [e.get("actions") for e in demo["data"]]
+
+
+def test_the_summary_pools_seeds_with_a_wilson_interval(tmp_path):
+    for seed, wins in ((0, [3, 0]), (1, [1, 2])):
+        run = tmp_path / f"robot_s{seed}"
+        run.mkdir()
+        (run / "metrics.jsonl").write_text("".join(json.dumps({"step": 50 * i, "loss_action": 0.1 * i,
+                                                              "step_time": 0.3}) + "\n" for i in range(1, 6)))
+        ev = tmp_path / f"robot_s{seed}.eval"
+        ev.mkdir()
+        tasks = {t: {"successes": w, "episodes": 10} for t, w in zip(("open_drawer", "press_button"), wins)}
+        (ev / "results.json").write_text(json.dumps({"settings": [{"tasks": tasks}]}))
+    res = demo_arms.summarize(tmp_path, ["robot", "demo"], [0, 1])
+    assert list(res["arms"]) == ["robot"]            # an arm with no evaluated seed is left out
+    pooled = res["arms"]["robot"]["pooled"]
+    assert (pooled["successes"], pooled["episodes"], pooled["rate"]) == (6, 40, 0.15)
+    assert pooled["ci95"][0] < 0.15 < pooled["ci95"][1]
+    assert res["arms"]["robot"]["seeds"][0]["action_loss_last20"] == 0.5
+    assert "| robot | 0 | 3/20 |" in demo_arms.markdown(res, "cpu")
