@@ -48,13 +48,14 @@ def with_video(raw: dict) -> dict:
 
 
 def action_rows_kept(raw: dict) -> dict:
-    """The hand's rows added to the batch instead of taking action rows' places: batch 36, the hand at 1/9
-    of it, so that the action rows stay 32 a batch on average (the demo: 28 of 32)."""
+    """Each action-free entry's rows added to the batch instead of taking action rows' places: 4 more rows
+    per such entry (batch 36 with the hand alone), each entry at 4 of them, so that the action rows stay
+    32 of a batch on average (the demo: 28 of 32)."""
     free = [e for e in raw["data"] if e.get("actions") is False]
     acting = sum(e["weight"] for e in raw["data"] if e.get("actions") is not False)
-    raw["batch_size"] = 36
+    raw["batch_size"] = 32 + 4 * len(free)
     for e in free:
-        e["weight"] = acting / 8 / len(free)
+        e["weight"] = acting / 8
     return raw
 
 
@@ -74,6 +75,9 @@ ARMS = {
     "video": (with_video.__doc__, with_video),
     "b36": (action_rows_kept.__doc__, action_rows_kept),
     "robot_free": (robot_frames_free.__doc__, robot_frames_free),
+    "video_b40": ("the arm's video as a fourth action-free entry, and each action-free entry's rows added to the "
+                  "batch (40: 32 action rows, 4 of the hand's, 4 of the video's)",
+                  lambda raw: action_rows_kept(with_video(raw))),
 }
 
 
@@ -138,7 +142,7 @@ def summarize(out: Path, arms: list[str], seeds: list[int]) -> dict:
                               if steps else None, "action_loss_last20": final_action_loss(run)}
         if per_seed:
             lo, hi = wilson(*total)
-            res["arms"][arm] = {"change": ARMS[arm][0].split("\n")[0] if arm in ARMS else arm, "seeds": per_seed,
+            res["arms"][arm] = {"change": " ".join(ARMS[arm][0].split()) if arm in ARMS else arm, "seeds": per_seed,
                                 "pooled": {"successes": total[0], "episodes": total[1],
                                            "rate": round(total[0] / total[1], 4), "ci95": [round(lo, 4), round(hi, 4)]}}
     return res

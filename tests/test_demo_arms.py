@@ -44,6 +44,8 @@ def test_the_arms_change_what_their_docstrings_say(tmp_path):
     b36 = demo_arms.arm_config("b36", tmp_path, tmp_path / "r", 0)
     # 32 of 36 rows carry actions on average, as 32 of 32 would without the hand
     assert b36["batch_size"] * (1 - shares(b36)["free"]) == pytest.approx(32)
+    both = demo_arms.arm_config("video_b40", tmp_path, tmp_path / "r", 0)
+    assert both["batch_size"] == 40 and both["batch_size"] * (1 - shares(both)["free"]) == pytest.approx(32)
     free = demo_arms.arm_config("robot_free", tmp_path, tmp_path / "r", 0)
     assert {e["path"] for e in free["data"]} == {str(tmp_path / "robot")}
     assert [e.get("actions") for e in free["data"]] == [e.get("actions") for e in demo["data"]]
