@@ -75,6 +75,8 @@ ARMS = {
     "video": (with_video.__doc__, with_video),
     "b36": (action_rows_kept.__doc__, action_rows_kept),
     "robot_free": (robot_frames_free.__doc__, robot_frames_free),
+    "free_detached": ("arch.free_cond_grad = false: the action-free rows' world-model gradient stops at the condition",
+                      lambda raw: {**raw, "arch": {**raw.get("arch", {}), "free_cond_grad": False}}),
     "video_b40": ("the arm's video as a fourth action-free entry, and each action-free entry's rows added to the "
                   "batch (40: 32 action rows, 4 of the hand's, 4 of the video's)",
                   lambda raw: action_rows_kept(with_video(raw))),

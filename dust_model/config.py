@@ -69,6 +69,9 @@ class DustConfig:
     cond_pos_cameras: int = 0
     # objective
     lambda_wm: float = 1.0
+    # rows without actions (action-free video, `actions = false`) train the condition path through their
+    # world-model loss; False stops their gradient at the condition (they still train the streams)
+    free_cond_grad: bool = True
     lambda_align: float = 0.2      # FLARE's alignment weight
     align_layer: int = -1          # FLARE: the DiT layer whose future-token activations are aligned; -1 = the middle
     beta_s: float = 0.999

@@ -34,6 +34,8 @@ class DUST(nn.Module):
                  tau_o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         enc, emb, mask = self.enc, batch["embodiment"], batch["cond_mask"]
         cond = enc.condition(batch)
+        if self.training and not self.cfg.free_cond_grad:   # action-free rows leave the condition path untrained
+            cond = torch.where(flow.has_action(batch)[:, None, None], cond, cond.detach())
         ta, to = enc.t_action(tau_a), enc.t_vision(tau_o)   # each stream's own timestep embedding
         a = enc.action_tokens(batch["state"], batch["state_mask"], actions, tau_a, emb)
         o = enc.vision(future)

@@ -24,7 +24,7 @@ from dust_model import MODELS, PRESETS, DustConfig
 STAGES = ("pretrain", "finetune")
 ARCH_KEYS = ("width", "heads", "mmdit_layers", "dit_layers", "ff_mult", "hidden", "cond_layers", "cond_width",
              "cond_whiten", "future_tokens", "num_embodiments", "lambda_wm", "lambda_align", "align_layer", "beta_s",
-             "frame_width", "frame_aux", "cond_aux", "cond_aux_starts", "cond_aux_embodiment")
+             "frame_width", "frame_aux", "cond_aux", "cond_aux_starts", "cond_aux_embodiment", "free_cond_grad")
 
 
 class ConfigError(ValueError):

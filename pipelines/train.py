@@ -292,7 +292,7 @@ class Trainer:
         fresh_pos = theirs["cond_pos_cameras"] == 0 and mine["cond_pos_cameras"] > 0
         pos_keys = ("cond_pos_cameras",) if fresh_pos else ()
         diff = sorted(k for k in mine if mine[k] != theirs[k]
-                      and k not in ("lambda_wm", "lambda_align", *frame_keys, *film_keys, *pos_keys))
+                      and k not in ("lambda_wm", "lambda_align", "free_cond_grad", *frame_keys, *film_keys, *pos_keys))
         if diff:
             raise CheckpointMismatch(f"init_from {ckpt}: incompatible model ({', '.join(f'{k} {theirs.get(k)} vs {mine[k]}' for k in diff)}); "
                                      f"set max_state_dim/max_action_dim/vision_grid/arch to match the pretrained run")

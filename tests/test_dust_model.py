@@ -178,6 +178,33 @@ def test_video_only_and_future_less_samples():
     assert float(parts2["action"]) == pytest.approx(float(parts["action"]), rel=1e-6)
 
 
+def test_free_cond_grad_off_keeps_action_free_rows_out_of_the_condition_path():
+    """arch.free_cond_grad = false: the world-model loss of rows without actions trains the streams, not the
+    condition encoder; the rows with actions train it as before, and the forward pass is the same."""
+    from dataclasses import replace
+
+    def cond_grad(flag: bool, rows: slice) -> tuple[float, float, torch.Tensor]:
+        cfg = replace(TINY, free_cond_grad=flag)
+        model = seeded("dust", cfg)
+        randomize_modulation(model)       # AdaLN-Zero passes no gradient to the condition at init
+        batch = make_batch(cfg)
+        batch["action_mask"][1:] = False  # samples 1 and 2: action-free video
+        tau = torch.full((3,), 0.5)
+        _, v_o = model.velocity(batch, batch["action"], tau, batch["future"], tau)
+        v_o[rows].pow(2).mean().backward()
+        grads = [p.grad for n, p in model.named_parameters() if n.startswith("enc.cond.") and p.grad is not None]
+        vision = [p.grad for n, p in model.named_parameters() if n.startswith("vision_dit") and p.grad is not None]
+        return sum(float(g.abs().sum()) for g in grads), sum(float(g.abs().sum()) for g in vision), v_o.detach()
+
+    on_free, on_free_vision, out_on = cond_grad(True, slice(1, None))
+    off_free, off_free_vision, out_off = cond_grad(False, slice(1, None))
+    assert on_free > 0 and off_free == 0
+    assert off_free_vision == pytest.approx(on_free_vision) and off_free_vision > 0
+    assert torch.equal(out_on, out_off)
+    acting_off, acting_on = cond_grad(False, slice(0, 1))[0], cond_grad(True, slice(0, 1))[0]
+    assert acting_off == pytest.approx(acting_on) and acting_on > 0
+
+
 def test_fixed_seed_gives_identical_losses():
     losses = []
     for _ in range(2):
