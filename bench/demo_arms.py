@@ -1,11 +1,12 @@
 """The demo's config and its one-change variants, trained and evaluated on the demo's recorded data.
 
-  python bench/demo_arms.py --data out/demo/data --out out/demo_arms --arms demo,robot --seeds 0,1
+  python bench/demo_arms.py --data out/demo/data --out out/demo_arms --arms demo,human --seeds 0,1
   python bench/demo_arms.py --out out/demo_arms --report-only
 
 `make demo` trains one config (pipelines/configs/demo_joint.toml) on one seed. Whether a change to its
 mixture helps the policy is a comparison of closed-loop success between arms on the same recorded data,
-over several seeds, with each arm one change away from the demo's config (ARMS below). Each (arm, seed)
+over several seeds, with each arm one change away from the demo's config (ARMS below; the shipped config
+trains the robot alone, and the arms add the other recorded data to it in the ways measured in notes 73-75). Each (arm, seed)
 trains with `dustdata train` (the config is written beside the run as config.toml) and is evaluated with
 `dustdata eval` on the demo's tasks and episodes; finished runs and evaluations are kept, so a re-run
 resumes. Out: DIR/summary.json and DIR/summary.md (per-task successes per seed, each arm's pooled success
@@ -26,31 +27,31 @@ REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "pipelines" / "configs" / "demo_joint.toml"
 
 
-def entries(raw: dict, path_end: str) -> list[dict]:
-    return [e for e in raw["data"] if e["path"].rstrip("/").endswith(path_end)]
+def robot_path(raw: dict) -> str:
+    return next(e["path"] for e in raw["data"] if e["path"].rstrip("/").endswith("robot"))
 
 
-def robot_only(raw: dict) -> dict:
-    """Without the hand's action-free entry; the starts entry keeps half of every batch."""
-    raw["data"] = [e for e in raw["data"] if not e["path"].rstrip("/").endswith("human")]
-    plain = [e for e in raw["data"] if "starts" not in e]
+def with_free(raw: dict, name: str) -> dict:
+    """`name` (a dataset beside the robot's, or "robot" itself) as an action-free entry of weight 1, the starts
+    entry raised to keep half of every batch (robot 3, `name` 1, starts 4: the demo's mixture until note 75)."""
+    path = robot_path(raw) if name == "robot" else str(Path(robot_path(raw)).parent / name)
+    raw["data"].insert(1, {"path": path, "weight": 1.0, "actions": False})
     for e in raw["data"]:
         if "starts" in e:
-            e["weight"] = sum(p["weight"] for p in plain)
+            e["weight"] = sum(x["weight"] for x in raw["data"] if "starts" not in x)
     return raw
 
 
 def with_video(raw: dict) -> dict:
-    """The arm's video as a fourth, action-free entry of weight 1."""
-    robot = entries(raw, "robot")[0]["path"]
-    raw["data"].append({"path": str(Path(robot).parent / "video"), "weight": 1.0, "actions": False})
+    """The arm's video appended as a further action-free entry of weight 1 (the starts entry unchanged)."""
+    raw["data"].append({"path": str(Path(robot_path(raw)).parent / "video"), "weight": 1.0, "actions": False})
     return raw
 
 
 def action_rows_kept(raw: dict) -> dict:
     """Each action-free entry's rows added to the batch instead of taking action rows' places: 4 more rows
     per such entry (batch 36 with the hand alone), each entry at 4 of them, so that the action rows stay
-    32 of a batch on average (the demo: 28 of 32)."""
+    32 of a batch on average (`human`: 28 of 32)."""
     free = [e for e in raw["data"] if e.get("actions") is False]
     acting = sum(e["weight"] for e in raw["data"] if e.get("actions") is not False)
     raw["batch_size"] = 32 + 4 * len(free)
@@ -59,27 +60,30 @@ def action_rows_kept(raw: dict) -> dict:
     return raw
 
 
-def robot_frames_free(raw: dict) -> dict:
-    """The hand's entry replaced by the robot's own episodes with their actions masked: the same share of
-    action-free rows, with frames of the robot's own scenes."""
-    robot = entries(raw, "robot")[0]["path"]
-    for e in raw["data"]:
-        if e["path"].rstrip("/").endswith("human"):
-            e["path"] = robot
+def detached(raw: dict) -> dict:
+    """arch.free_cond_grad = false: the action-free rows' world-model gradient stops at the condition."""
+    raw.setdefault("arch", {})["free_cond_grad"] = False
     return raw
 
 
+def human(raw: dict) -> dict:
+    return with_free(raw, "human")
+
+
+# each arm one change (or one named combination) on the shipped config, which trains the robot alone
 ARMS = {
-    "demo": ("the shipped config (pipelines/configs/demo_joint.toml)", lambda raw: raw),
-    "robot": (robot_only.__doc__, robot_only),
-    "video": (with_video.__doc__, with_video),
-    "b36": (action_rows_kept.__doc__, action_rows_kept),
-    "robot_free": (robot_frames_free.__doc__, robot_frames_free),
-    "free_detached": ("arch.free_cond_grad = false: the action-free rows' world-model gradient stops at the condition",
-                      lambda raw: {**raw, "arch": {**raw.get("arch", {}), "free_cond_grad": False}}),
-    "video_b40": ("the arm's video as a fourth action-free entry, and each action-free entry's rows added to the "
-                  "batch (40: 32 action rows, 4 of the hand's, 4 of the video's)",
-                  lambda raw: action_rows_kept(with_video(raw))),
+    "demo": ("the shipped config (pipelines/configs/demo_joint.toml): the robot alone", lambda raw: raw),
+    "human": ("the simulated human hand as an action-free entry (robot 3, hand 1, starts 4)", human),
+    "human_video": ("`human` and the arm's video as a further action-free entry of weight 1",
+                    lambda raw: with_video(human(raw))),
+    "human_b36": ("`human` with the hand's rows added to the batch: batch 36, 32 action rows on average",
+                  lambda raw: action_rows_kept(human(raw))),
+    "robot_free": ("`human` with the robot's own episodes in the hand's place (their actions masked): the same "
+                   "share of action-free rows, with the robot's own frames", lambda raw: with_free(raw, "robot")),
+    "human_detached": ("`human` with arch.free_cond_grad = false: the hand's world-model gradient stops at the "
+                       "condition", lambda raw: detached(human(raw))),
+    "human_video_b40": ("`human_video` with each action-free entry's rows added to the batch (40: 32 action rows, "
+                        "4 of the hand's, 4 of the video's)", lambda raw: action_rows_kept(with_video(human(raw)))),
 }
 
 
@@ -144,7 +148,7 @@ def summarize(out: Path, arms: list[str], seeds: list[int]) -> dict:
                               if steps else None, "action_loss_last20": final_action_loss(run)}
         if per_seed:
             lo, hi = wilson(*total)
-            res["arms"][arm] = {"change": " ".join(ARMS[arm][0].split()) if arm in ARMS else arm, "seeds": per_seed,
+            res["arms"][arm] = {"change": ARMS[arm][0] if arm in ARMS else arm, "seeds": per_seed,
                                 "pooled": {"successes": total[0], "episodes": total[1],
                                            "rate": round(total[0] / total[1], 4), "ci95": [round(lo, 4), round(hi, 4)]}}
     return res
@@ -175,7 +179,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=Path("out/demo/data"), help="the demo's recorded data (robot, human, video)")
     p.add_argument("--out", type=Path, default=Path("out/demo_arms"))
-    p.add_argument("--arms", default="demo,robot", help=f"comma-separated, of: {', '.join(ARMS)}")
+    p.add_argument("--arms", default="demo,human", help=f"comma-separated, of: {', '.join(ARMS)}")
     p.add_argument("--seeds", default="0,1")
     p.add_argument("--tasks", default="pick_place_bowl,stack_cube,open_drawer,close_drawer,push_zone,press_button")
     p.add_argument("--episodes", type=int, default=10, help="per task")

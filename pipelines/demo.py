@@ -4,9 +4,10 @@
               as MP4, and a simulated human hand doing the tasks as EgoDex HDF5 + MP4
   2. convert  each with its converter (`dustdata convert mcap | video | egodex`), then validate
   3. stats + embed (the offline tiny tower) + validate
-  4. train    one joint run from scratch on the robot + human-hand mixture (the hand as action-free
-              video); the arm's video is recorded and converted, but neither a video-pretrained start
-              nor the video as a mixture entry helped this policy (note 74), so it is not trained on
+  4. train    one joint run (actions + world model) from scratch on the robot's demos; the arm's video
+              and the human hand are recorded and converted, but neither a video-pretrained start nor
+              either of them as an action-free mixture entry helped this policy (notes 74-75), so
+              they are not trained on
   5. eval     closed loop on DustBench through `Policy.act`
   6. report   DIR/report.md: the success table, the loss curves, a contact sheet
 
@@ -115,15 +116,17 @@ CONFIGS = Path(__file__).parent / "configs"
 def train(out: Path, s: Sizes, data: dict[str, Path]) -> dict[str, Path]:
     """The shipped demo config (pipelines/configs/demo_joint.toml), pointed at this demo's folders and sizes.
 
-    One run from scratch. The video-only pretraining stage (demo_pretrain.toml, `init_from`) stays a
-    real option for a user's rig, but on this data its start cost the policy more than half its
-    successes, and the video as an action-free mixture entry took it to 0-10% (bench/diagnosis_notes.md
-    note 74), so the demo's video is converted and validated and not trained on."""
+    One run from scratch on the robot's demos. The video-only pretraining stage (demo_pretrain.toml,
+    `init_from`) and action-free mixture entries (`actions = false`) stay real options for a user's rig,
+    but on this data the video-pretrained start cost the policy more than half its successes, and the
+    arm's video or the human hand as an action-free entry cost it a third to all of them
+    (bench/diagnosis_notes.md notes 74-75), so the demo converts and validates them and trains on the
+    robot alone."""
     run = out / "runs" / "finetune"
     if not (run / "summary.json").exists():
         sets = [f"out={str(run)!r}", f"steps={s.finetune_steps}", f"preset={s.preset!r}", f"batch_size={s.batch_size}",
                 f"num_workers={min(s.workers, 2)}", f"data.0.path={str(data['robot'])!r}",
-                f"data.1.path={str(data['human'])!r}", f"data.2.path={str(data['robot'])!r}",
+                f"data.1.path={str(data['robot'])!r}",
                 *(["log_every=2"] if s is QUICK else [])]
         step(["train", str(CONFIGS / "demo_joint.toml"), "--resume", *[a for x in sets for a in ("--set", x)]])
     return {"finetune": run}

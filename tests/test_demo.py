@@ -27,7 +27,8 @@ def test_quick_demo_runs_every_stage(tmp_path):
     assert meta["stage"] == "finetune" and (run / "loss.png").stat().st_size > 0
     assert not (out / "runs" / "pretrain").exists()   # one run from scratch (note 74)
     mixture = [e["path"] for e in json.loads((run / "run.json").read_text())["config"]["data"]]
-    assert mixture == [str(out / "data" / n) for n in ("robot", "human", "robot")]
+    assert mixture == [str(out / "data" / n) for n in ("robot", "robot")]   # the robot alone (note 75)
+    assert [e.get("starts") for e in json.loads((run / "run.json").read_text())["config"]["data"]] == [None, 4]
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert all(r["loss_action"] > 0 and r["loss_wm"] > 0 for r in rows)
     results = json.loads((out / "eval" / "results.json").read_text())

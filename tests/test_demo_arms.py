@@ -33,22 +33,26 @@ def test_every_arm_is_a_config_the_trainer_reads_back_unchanged(arm, tmp_path):
     assert all(Path(e["path"]).parent == tmp_path / "data" for e in cfg.data)
 
 
-def test_the_arms_change_what_their_docstrings_say(tmp_path):
-    demo = demo_arms.arm_config("demo", tmp_path, tmp_path / "r", 0)
-    robot = demo_arms.arm_config("robot", tmp_path, tmp_path / "r", 0)
-    assert not any(e["path"].endswith("human") for e in robot["data"])
-    assert shares(robot)["starts"] == pytest.approx(0.5) == shares(demo)["starts"]
-    video = demo_arms.arm_config("video", tmp_path, tmp_path / "r", 0)
-    assert video["data"][:-1] == demo["data"]
+def test_the_arms_change_what_they_say(tmp_path):
+    arm = lambda name: demo_arms.arm_config(name, tmp_path, tmp_path / "r", 0)  # noqa: E731
+    demo, human = arm("demo"), arm("human")
+    assert {e["path"] for e in demo["data"]} == {str(tmp_path / "robot")} and shares(demo)["starts"] == 0.5
+    # the demo's mixture until note 75: robot 3, the hand 1 (action-free), starts 4
+    assert [(Path(e["path"]).name, e["weight"], e.get("actions", True), e.get("starts")) for e in human["data"]] == \
+        [("robot", 3.0, True, None), ("human", 1.0, False, None), ("robot", 4.0, True, 4)]
+    video = arm("human_video")
+    assert video["data"][:-1] == human["data"]
     assert video["data"][-1] == {"path": str(tmp_path / "video"), "weight": 1.0, "actions": False}
-    b36 = demo_arms.arm_config("b36", tmp_path, tmp_path / "r", 0)
-    # 32 of 36 rows carry actions on average, as 32 of 32 would without the hand
+    b36 = arm("human_b36")
+    # 32 of 36 rows carry actions on average, as 32 of 32 do without the hand
     assert b36["batch_size"] * (1 - shares(b36)["free"]) == pytest.approx(32)
-    both = demo_arms.arm_config("video_b40", tmp_path, tmp_path / "r", 0)
+    both = arm("human_video_b40")
     assert both["batch_size"] == 40 and both["batch_size"] * (1 - shares(both)["free"]) == pytest.approx(32)
-    free = demo_arms.arm_config("robot_free", tmp_path, tmp_path / "r", 0)
+    free = arm("robot_free")
     assert {e["path"] for e in free["data"]} == {str(tmp_path / "robot")}
-    assert [e.get("actions") for e in free["data"]] == [e.get("actions") for e in demo["data"]]
+    assert [(e["weight"], e.get("actions")) for e in free["data"]] == [(e["weight"], e.get("actions"))
+                                                                       for e in human["data"]]
+    assert arm("human_detached")["arch"]["free_cond_grad"] is False and "free_cond_grad" not in human["arch"]
 
 
 def test_the_summary_pools_seeds_with_a_wilson_interval(tmp_path):
