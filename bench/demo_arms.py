@@ -31,13 +31,14 @@ def robot_path(raw: dict) -> str:
     return next(e["path"] for e in raw["data"] if e["path"].rstrip("/").endswith("robot"))
 
 
-def with_free(raw: dict, name: str) -> dict:
-    """`name` (a dataset beside the robot's, or "robot" itself) as an action-free entry of weight 1, the starts
-    entry raised to keep half of every batch (robot 3, `name` 1, starts 4: the demo's mixture until note 75)."""
+def with_free(raw: dict, name: str, half: bool = True) -> dict:
+    """`name` (a dataset beside the robot's, or "robot" itself) as an action-free entry of weight 1; with `half`
+    the starts entry raised to keep half of every batch (robot 3, `name` 1, starts 4: the demo's mixture until
+    note 75, whose action rows are then 12 later steps and 16 first steps of 32, against 16 and 16 without it)."""
     path = robot_path(raw) if name == "robot" else str(Path(robot_path(raw)).parent / name)
     raw["data"].insert(1, {"path": path, "weight": 1.0, "actions": False})
     for e in raw["data"]:
-        if "starts" in e:
+        if "starts" in e and half:
             e["weight"] = sum(x["weight"] for x in raw["data"] if "starts" not in x)
     return raw
 
@@ -78,6 +79,9 @@ ARMS = {
                     lambda raw: with_video(human(raw))),
     "human_b36": ("`human` with the hand's rows added to the batch: batch 36, 32 action rows on average",
                   lambda raw: action_rows_kept(human(raw))),
+    "human_added": ("the hand's rows on top of the shipped batch: batch 36, robot 3, starts 3, the hand 0.75, so "
+                    "the action rows are the shipped config's (16 later steps, 16 first steps on average) plus 4 of "
+                    "the hand's", lambda raw: action_rows_kept(with_free(raw, "human", half=False))),
     "robot_free": ("`human` with the robot's own episodes in the hand's place (their actions masked): the same "
                    "share of action-free rows, with the robot's own frames", lambda raw: with_free(raw, "robot")),
     "human_detached": ("`human` with arch.free_cond_grad = false: the hand's world-model gradient stops at the "

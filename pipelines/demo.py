@@ -6,8 +6,8 @@
   3. stats + embed (the offline tiny tower) + validate
   4. train    one joint run (actions + world model) from scratch on the robot's demos; the arm's video
               and the human hand are recorded and converted, but neither a video-pretrained start nor
-              either of them as an action-free mixture entry helped this policy (notes 74-75), so
-              they are not trained on
+              the hand's rows added to the batch helped this policy (notes 74-75), so they are not
+              trained on
   5. eval     closed loop on DustBench through `Policy.act`
   6. report   DIR/report.md: the success table, the loss curves, a contact sheet
 
@@ -119,9 +119,9 @@ def train(out: Path, s: Sizes, data: dict[str, Path]) -> dict[str, Path]:
     One run from scratch on the robot's demos. The video-only pretraining stage (demo_pretrain.toml,
     `init_from`) and action-free mixture entries (`actions = false`) stay real options for a user's rig,
     but on this data the video-pretrained start cost the policy more than half its successes, and the
-    arm's video or the human hand as an action-free entry cost it a third to all of them
-    (bench/diagnosis_notes.md notes 74-75), so the demo converts and validates them and trains on the
-    robot alone."""
+    hand's rows added on top of the robot's batch gave the robot alone's success, no more (one seed;
+    mixtures that took later-step action rows cost 15-20 points; bench/diagnosis_notes.md notes 74-75),
+    so the demo converts and validates them and trains on the robot alone."""
     run = out / "runs" / "finetune"
     if not (run / "summary.json").exists():
         sets = [f"out={str(run)!r}", f"steps={s.finetune_steps}", f"preset={s.preset!r}", f"batch_size={s.batch_size}",

@@ -48,6 +48,10 @@ def test_the_arms_change_what_they_say(tmp_path):
     assert b36["batch_size"] * (1 - shares(b36)["free"]) == pytest.approx(32)
     both = arm("human_video_b40")
     assert both["batch_size"] == 40 and both["batch_size"] * (1 - shares(both)["free"]) == pytest.approx(32)
+    added = arm("human_added")
+    # the shipped config's action rows (16 later steps and 16 first steps a batch) plus 4 of the hand's
+    rows = {k: v * added["batch_size"] for k, v in shares(added).items()}
+    assert rows == pytest.approx({"acting": 16, "starts": 16, "free": 4})
     free = arm("robot_free")
     assert {e["path"] for e in free["data"]} == {str(tmp_path / "robot")}
     assert [(e["weight"], e.get("actions")) for e in free["data"]] == [(e["weight"], e.get("actions"))
