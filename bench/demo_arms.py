@@ -119,13 +119,6 @@ def toml_dump(raw: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def final_action_loss(run: Path, fraction: float = 0.2) -> float | None:
-    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
-    vals = [r["loss_action"] for r in rows if "loss_action" in r]
-    tail = vals[int(len(vals) * (1 - fraction)):]
-    return round(sum(tail) / len(tail), 4) if tail else None
-
-
 def successes(results: dict) -> dict[str, tuple[int, int]]:
     tasks = results["settings"][0]["tasks"]
     return {t: (v["successes"], v["episodes"]) for t, v in tasks.items()}
@@ -133,6 +126,7 @@ def successes(results: dict) -> dict[str, tuple[int, int]]:
 
 def summarize(out: Path, arms: list[str], seeds: list[int]) -> dict:
     from pipelines.evaluate import wilson
+    from reproduce import final_action_loss   # bench/: the same training-loss summary as the reproduction's
     res: dict = {"bench": "demo_arms", "arms": {}}
     for arm in arms:
         per_seed, total = {}, [0, 0]
@@ -145,11 +139,12 @@ def summarize(out: Path, arms: list[str], seeds: list[int]) -> dict:
             s, n = sum(v[0] for v in tasks.values()), sum(v[1] for v in tasks.values())
             total = [total[0] + s, total[1] + n]
             timing = json.loads((run / "timing.json").read_text()) if (run / "timing.json").exists() else {}
+            loss = final_action_loss(run)
             steps = sorted(json.loads(x)["step_time"] for x in (run / "metrics.jsonl").read_text().splitlines()
                            if x.strip() and "step_time" in x)
             per_seed[seed] = {"successes": s, "episodes": n, "tasks": {t: v[0] for t, v in tasks.items()},
                               "train_s": timing.get("train_s"), "median_step_s": round(steps[len(steps) // 2], 3)
-                              if steps else None, "action_loss_last20": final_action_loss(run)}
+                              if steps else None, "action_loss_last20": None if loss is None else round(loss, 4)}
         if per_seed:
             lo, hi = wilson(*total)
             res["arms"][arm] = {"change": ARMS[arm][0] if arm in ARMS else arm, "seeds": per_seed,
