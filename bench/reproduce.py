@@ -1,6 +1,6 @@
 """The paper's claims in miniature on DustBench; results into bench/REPRODUCTION.md, every number computed here.
 
-  python bench/reproduce.py [--out DIR] [--base CONFIG] [--seeds 3] [--steps N] [--episodes 10] [--rows ...]
+  python bench/reproduce.py [--out DIR] [--base CONFIG] [--seeds 3] [--steps N] [--episodes 30] [--rows ...]
 
 Every row trains the recipe of --base (default: the demo's run, pipelines/configs/demo_joint.toml; its data
 entries and init_from are replaced by each row's), with the same data and training budget (steps, batch, preset)
@@ -10,6 +10,11 @@ reproduction before 2026-12-22. Each row is trained with --seeds seeds; success 
 with a 95% t-interval. Resumable: a finished run or evaluation is skipped, so the tables accumulate over several
 invocations, and REPRODUCTION.md is rewritten after every row of every seed with what has finished; `--report-only`
 gathers every finished run under OUT without training or evaluating anything.
+
+The report opens with the paper's claims (CLAIMS below): each a difference between two rows that the paper says is
+positive, paired by training seed, with its 95% t-interval and a verdict: reproduced (every interval of the claim
+above 0), contradicted (one below 0) or unresolved. With 3 seeds the interval's half-width is ~4.3 / sqrt(3) of the
+seeds' spread: a claim still unresolved there wants --seeds 5.
 
 Rows (paper tables in brackets):
   main        dust vs groot_dit vs flare, trained on the robot demos                 [Tables 1-3]
@@ -186,8 +191,8 @@ class Repro:
 
         def add(row: str, entries: dict) -> None:
             if all(v is not None for v in entries.values()):
-                for name, value in entries.items():
-                    res[row].setdefault(name, []).append(value)
+                for name, value in entries.items():   # each entry knows its seed: the claims pair rows by it
+                    res[row].setdefault(name, []).append({**value, "seed": seed})
             on_progress(res)
 
         for seed in self.seeds:
@@ -231,6 +236,82 @@ class Repro:
         return res
 
 
+# The paper's claims, each a set of differences a - b that it says are positive (success points, or the action
+# error's rise). (row, entry, metric) of a and of b; `overall` is closed-loop success, a noise level is noise_mse's.
+CLAIMS = (
+    ("DUST beats the GR00T-style DiT and FLARE (Tables 1-3)",
+     ((("main", "dust", "overall"), ("main", "groot_dit", "overall")),
+      (("main", "dust", "overall"), ("main", "flare", "overall")))),
+    ("Both design elements count: DUST beats the decoupled-stream DiT and the MMDiT with one noise level (Table 6a)",
+     ((("ablation", "dust", "overall"), ("ablation", "dit_decoupled", "overall")),
+      (("ablation", "dust", "overall"), ("ablation", "mmdit_joint", "overall")))),
+    ("More vision denoising steps help: asynchronous N_o = 32 beats N_o = 4 (Table 4)",
+     ((("scaling", "async N_A=4 N_o=32", "overall"), ("scaling", "async N_A=4 N_o=4", "overall")),)),
+    ("Video pretraining helps the few-demo policy (Table 5b)",
+     ((("pretrain", "video pretrain + few demos", "overall"), ("pretrain", "few demos alone", "overall")),)),
+    ("Joint training with the second embodiment and human hands helps (Table 5a)",
+     ((("joint", "robot + arm + human", "overall"), ("joint", "robot alone", "overall")),)),
+    ("With zero vision denoising steps DUST still beats the GR00T-style DiT (appendix)",
+     ((("zero_vision", "zero vision steps", "overall"), ("main", "groot_dit", "overall")),)),
+    ("The action error rises with the noise on the true future embedding (appendix)",
+     ((("noise_mse", "dust", "1.0"), ("noise_mse", "dust", "0.0")),)),
+)
+
+
+def paired_difference(res: dict, a: tuple[str, str, str], b: tuple[str, str, str]) -> dict | None:
+    """a - b over the seeds both have: mean, 95% t-interval and n (None before two seeds)."""
+    def by_seed(row: str, name: str, metric: str) -> dict:
+        return {e["seed"]: e[metric] for e in res.get(row, {}).get(name, []) if metric in e and "seed" in e}
+
+    va, vb = by_seed(*a), by_seed(*b)
+    diffs = [va[s] - vb[s] for s in sorted(set(va) & set(vb))]
+    if len(diffs) < 2:
+        return {"n": len(diffs), "mean": float(np.mean(diffs)) if diffs else None, "lo": None, "hi": None}
+    m, h = t95(diffs)
+    return {"n": len(diffs), "mean": m, "lo": m - h, "hi": m + h}
+
+
+def verdict(diffs: list[dict]) -> str:
+    """reproduced: every difference's interval above 0; contradicted: one below 0; else unresolved."""
+    if any(d["hi"] is not None and d["hi"] < 0 for d in diffs):
+        return "contradicted"
+    if diffs and all(d["lo"] is not None and d["lo"] > 0 for d in diffs):
+        return "reproduced"
+    return "unresolved"
+
+
+def claims(res: dict) -> list[dict]:
+    out = []
+    for text, comparisons in CLAIMS:
+        diffs = [{"a": a, "b": b, **paired_difference(res, a, b)} for a, b in comparisons]
+        out.append({"claim": text, "verdict": verdict(diffs), "differences": diffs})
+    return out
+
+
+def claims_markdown(res: dict) -> list[str]:
+    lines = ["## The paper's claims", "",
+             "Each claim is one or more differences a - b that the paper says are positive, paired by training seed "
+             "(the seeds both rows finished), with a 95% t-interval over those seeds: success in points, the noise "
+             "claim in MSE. **reproduced**: every interval of the claim lies above 0; **contradicted**: one lies below "
+             "0; **unresolved**: otherwise (or fewer than two seeds).", "",
+             "| # | claim | a - b | n | difference [95% CI] | verdict |", "|---|---|---|---|---|---|"]
+    for i, c in enumerate(claims(res), 1):
+        for j, d in enumerate(c["differences"]):
+            mse = d["a"][0] == "noise_mse"
+            scale, fmt = (1.0, "{:+.4f}") if mse else (100.0, "{:+.1f}")
+            if d["mean"] is None:
+                cell = "-"
+            elif d["lo"] is None:
+                cell = fmt.format(scale * d["mean"]) + " (one seed)"
+            else:
+                cell = fmt.format(scale * d["mean"]) + f" [{fmt.format(scale * d['lo'])}, {fmt.format(scale * d['hi'])}]"
+            name = (f"noise {d['a'][2]} - {d['b'][2]}" if mse
+                    else f"{d['a'][1]} - {d['b'][1]}" + (f" ({d['b'][0]})" if d["a"][0] != d["b"][0] else ""))
+            lines.append(f"| {i if j == 0 else ''} | {c['claim'] if j == 0 else ''} | {name} | {d['n']} | {cell} | "
+                         f"{('**' + c['verdict'] + '**') if j == 0 else ''} |")
+    return lines + [""]
+
+
 def markdown(res: dict, meta: dict) -> str:
     lines = ["# DustBench reproduction of the paper's claims", "",
              f"Written by `bench/reproduce.py` on {time.strftime('%Y-%m-%d')} ({meta['cpu']}); every number below "
@@ -243,7 +324,7 @@ def markdown(res: dict, meta: dict) -> str:
              f"[95% t-interval half-width, shown from 2 seeds on], n = number of seeds finished; train action loss: "
              f"the mean logged action flow-matching loss over the last 20% of training steps. "
              f"What these figures do and do not show, and the probes behind that reading: bench/RESULTS.md, "
-             f"\"DustBench reproduction: reading the figures\".", ""]
+             f"\"DustBench reproduction: reading the figures\".", "", *claims_markdown(res)]
     titles = {"main": "1. DUST vs GR00T-style DiT vs FLARE (paper Tables 1-3)",
               "ablation": "2. Ablations (paper Table 6a)",
               "scaling": "3. Test-time scaling: asynchronous vs synchronous (paper Table 4 and appendix)",
@@ -299,7 +380,8 @@ def main() -> int:
                    help="the training config every row starts from (default %(default)s)")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--steps", type=int, default=None, help="per run (default: the base's)")
-    p.add_argument("--episodes", type=int, default=10, help="per task")
+    p.add_argument("--episodes", type=int, default=30,
+                   help="per task and seed (default %(default)s: with 3 seeds, 540 episodes a row)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--rows", default=",".join(ROWS), help="comma-separated subset of " + ", ".join(ROWS))
     p.add_argument("--report", type=Path, default=REPO / "bench" / "REPRODUCTION.md")

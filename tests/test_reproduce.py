@@ -1,0 +1,61 @@
+"""bench/reproduce.py's claims: differences paired by seed, their intervals and the verdicts."""
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import reproduce  # noqa: E402
+
+
+def ev(rate: float, seed: int) -> dict:
+    return {"overall": rate, "pick_place": rate, "open_close": rate, "other": rate, "latency_ms": 10.0, "nfe": 4,
+            "train_action_loss": 0.1, "seed": seed}
+
+
+def rows(dust, groot, flare, seeds=(0, 1, 2)) -> dict:
+    return {"main": {"dust": [ev(r, s) for r, s in zip(dust, seeds)],
+                     "groot_dit": [ev(r, s) for r, s in zip(groot, seeds)],
+                     "flare": [ev(r, s) for r, s in zip(flare, seeds)]}}
+
+
+def test_a_claim_is_reproduced_only_when_every_difference_is_above_zero():
+    res = rows([0.50, 0.60, 0.55], [0.20, 0.25, 0.30], [0.30, 0.35, 0.32])
+    first = reproduce.claims(res)[0]
+    assert first["verdict"] == "reproduced"
+    d = first["differences"][0]
+    assert d["n"] == 3 and d["mean"] == pytest.approx(0.30) and 0 < d["lo"] < d["mean"] < d["hi"]
+    # one comparison inside the noise: the claim is not reproduced
+    res = rows([0.50, 0.60, 0.55], [0.20, 0.25, 0.30], [0.55, 0.50, 0.60])
+    assert reproduce.claims(res)[0]["verdict"] == "unresolved"
+
+
+def test_a_difference_below_zero_contradicts_and_one_seed_resolves_nothing():
+    res = rows([0.10, 0.12, 0.11], [0.40, 0.45, 0.42], [0.05, 0.02, 0.04])
+    assert reproduce.claims(res)[0]["verdict"] == "contradicted"
+    one = rows([0.9], [0.1], [0.1], seeds=(0,))
+    c = reproduce.claims(one)[0]
+    assert c["verdict"] == "unresolved" and c["differences"][0]["lo"] is None
+    # rows that have not run at all
+    assert all(c["verdict"] == "unresolved" for c in reproduce.claims({}))
+
+
+def test_differences_pair_the_seeds_both_rows_finished_across_tables():
+    res = rows([0.5, 0.5, 0.5], [0.20, 0.30, 0.25], [0.3, 0.3, 0.3])
+    # zero vision finished seeds 1 and 2 only: paired with groot_dit's seeds 1 and 2
+    res["zero_vision"] = {"zero vision steps": [ev(0.40, 1), ev(0.45, 2)]}
+    zero = reproduce.claims(res)[5]
+    assert zero["claim"].startswith("With zero vision")
+    d = zero["differences"][0]
+    assert d["n"] == 2 and d["mean"] == pytest.approx(((0.40 - 0.30) + (0.45 - 0.25)) / 2)
+
+
+def test_the_noise_claim_reads_the_error_per_level_and_the_report_prints_every_claim():
+    res = rows([0.5, 0.6, 0.55], [0.2, 0.25, 0.3], [0.3, 0.35, 0.32])
+    res["noise_mse"] = {"dust": [{"0.0": 0.090 + s / 1000, "1.0": 0.095 + s / 1000, "seed": s} for s in range(3)]}
+    noise = reproduce.claims(res)[6]
+    assert noise["verdict"] == "reproduced" and noise["differences"][0]["mean"] == pytest.approx(0.005)
+    text = "\n".join(reproduce.claims_markdown(res))
+    assert text.count("| **") == len(reproduce.CLAIMS)
+    assert "dust - groot_dit | 3 | +30.0 [" in text and "noise 1.0 - 0.0 | 3 | +0.0050" in text
+    assert "zero vision steps - groot_dit (main) | 0 | - |" in text
