@@ -86,6 +86,9 @@ ARMS = {
                    "share of action-free rows, with the robot's own frames", lambda raw: with_free(raw, "robot")),
     "human_detached": ("`human` with arch.free_cond_grad = false: the hand's world-model gradient stops at the "
                        "condition", lambda raw: detached(human(raw))),
+    "events": ("the condition regression also on the first 4 steps after every change of the gripper command "
+               "(`cond_aux_events`: after a grasp, where the cube goes is a second choice)",
+               lambda raw: {**raw, "cond_aux_events": True}),
     "human_video_b40": ("`human_video` with each action-free entry's rows added to the batch (40: 32 action rows, "
                         "4 of the hand's, 4 of the video's)", lambda raw: action_rows_kept(with_video(human(raw)))),
 }

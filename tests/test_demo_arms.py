@@ -57,6 +57,9 @@ def test_the_arms_change_what_they_say(tmp_path):
     assert [(e["weight"], e.get("actions")) for e in free["data"]] == [(e["weight"], e.get("actions"))
                                                                        for e in human["data"]]
     assert arm("human_detached")["arch"]["free_cond_grad"] is False and "free_cond_grad" not in human["arch"]
+    events = arm("events")
+    assert events["cond_aux_events"] is True and not demo.get("cond_aux_events")
+    assert {k: v for k, v in events.items() if k != "cond_aux_events"} == demo
 
 
 def test_the_summary_pools_seeds_with_a_wilson_interval(tmp_path):
