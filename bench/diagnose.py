@@ -77,6 +77,9 @@ PRECISION_CM = (1.0, 2.0, 4.0, 6.0)
 REPLAN = {"horizons": (1, 8), "ensembles": (0.0, 0.5), "noise": (4, 8)}
 REPLAN_VARIANTS = (2, 1)   # stage `replan` on a --variants run (its own weights): these exec horizons only
 HELD_OUT_SEED = 30_000
+# demos per task of the ladder's base data (seeds 0..24); its own, not the demo's (pipelines/demo.py FULL records 200
+# since note 72, and the ladder's tables and `more_demos` count from 25)
+DEMOS = 25
 FIRST, FIRST_EPISODES = 8, 30   # stage `first`: the first 8 control steps of 30 episodes per task (the choice alone)
 HANDOVER = 4   # stage `which`: the expert drives the first control steps of every episode, then the vision policy
 LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
@@ -360,7 +363,7 @@ def frames_label(variant: str) -> str:
 
 def data(out: Path) -> dict[str, Path]:
     """The robot demos and held-out demos, embedded with `tiny`, and both again with privileged scene tokens."""
-    got = prepare(out, FULL, {"robot": Source("mcap", ROBOT, FULL.robot_episodes, 0),
+    got = prepare(out, FULL, {"robot": Source("mcap", ROBOT, DEMOS, 0),
                               "robot_heldout": Source("mcap", ROBOT, 5, HELD_OUT_SEED)})
     for name in list(got):
         got[f"{name}-priv"] = privileged(got[name], out / "data" / f"{name}-priv")
@@ -488,7 +491,7 @@ def more_demos(out: Path, demos: int) -> dict[str, Path]:
     `robot_more<N>` (N more, seeds 100..)."""
     if demos < 100:
         raise SystemExit(f"demos = {demos}: a variant's demos per task are 100 or more")
-    srcs = {"robot_more": Source("mcap", ROBOT, 100 - FULL.robot_episodes, FULL.robot_episodes)}
+    srcs = {"robot_more": Source("mcap", ROBOT, 100 - DEMOS, DEMOS)}
     if demos > 100:
         srcs[f"robot_more{demos - 100}"] = Source("mcap", ROBOT, demos - 100, 100)
     return prepare(out, FULL, srcs)
