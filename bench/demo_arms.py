@@ -89,9 +89,12 @@ ARMS = {
     "events": ("the condition regression also on the first 4 steps after every change of the gripper command "
                "(`cond_aux_events`: after a grasp, where the cube goes is a second choice)",
                lambda raw: {**raw, "cond_aux_events": True}),
-    "lr6e-4": ("twice the learning rate (6e-4; the same warm-up and cosine): the seeds' action losses were still "
-               "falling at step 3000, the best seed's 500 steps ahead of the others", lambda raw: {**raw, "lr": 6e-4}),
-    "steps4500": ("1.5x the steps (4500, the cosine over them)", lambda raw: {**raw, "steps": 4500}),
+    "lr6e-4": ("twice the learning rate (6e-4; the same warm-up and cosine; note 76 ran it on the 3000-step config, "
+               "whose seeds' action losses were still falling at its end)", lambda raw: {**raw, "lr": 6e-4}),
+    "steps4500": ("4500 steps (the cosine over them): 1.5x the config's before note 76, the shipped one's since",
+                  lambda raw: {**raw, "steps": 4500}),
+    "steps3000": ("3000 steps (the cosine over them): the shipped config before note 76, and the base of every arm "
+                  "run before it (notes 74-76)", lambda raw: {**raw, "steps": 3000}),
     "human_video_b40": ("`human_video` with each action-free entry's rows added to the batch (40: 32 action rows, "
                         "4 of the hand's, 4 of the video's)", lambda raw: action_rows_kept(with_video(human(raw)))),
 }

@@ -47,7 +47,7 @@ class Sizes:
 
 
 FULL = Sizes(tuple(TASKS), robot_episodes=200, video_episodes=25, human_episodes=10, preset="small",
-             finetune_steps=3000, batch_size=32, eval_episodes=10)
+             finetune_steps=4500, batch_size=32, eval_episodes=10)
 QUICK = Sizes(("press_button", "open_drawer"), robot_episodes=2, video_episodes=2, human_episodes=1, preset="tiny",
               finetune_steps=6, batch_size=8, eval_episodes=1)
 
@@ -118,10 +118,11 @@ def train(out: Path, s: Sizes, data: dict[str, Path]) -> dict[str, Path]:
 
     One run from scratch on the robot's demos. The video-only pretraining stage (demo_pretrain.toml,
     `init_from`) and action-free mixture entries (`actions = false`) stay real options for a user's rig,
-    but on this data the video-pretrained start cost the policy more than half its successes, and the
-    hand's rows added on top of the robot's batch gave the robot alone's success, no more (one seed;
-    mixtures that took later-step action rows cost 15-20 points; bench/diagnosis_notes.md notes 74-75),
-    so the demo converts and validates them and trains on the robot alone."""
+    but on this data the video-pretrained start cost the policy more than half its successes, and
+    neither the hand as an action-free entry nor its rows added on top of the robot's batch did better
+    than the robot alone (whose seeds spread 20-38% at 3000 steps; bench/diagnosis_notes.md notes 74-76),
+    so the demo converts and validates them and trains on the robot alone, for 4500 steps (note 76:
+    46.7% over two seeds, against 27.8% over three at 3000)."""
     run = out / "runs" / "finetune"
     if not (run / "summary.json").exists():
         sets = [f"out={str(run)!r}", f"steps={s.finetune_steps}", f"preset={s.preset!r}", f"batch_size={s.batch_size}",

@@ -61,7 +61,8 @@ def test_the_arms_change_what_they_say(tmp_path):
     assert events["cond_aux_events"] is True and not demo.get("cond_aux_events")
     assert {k: v for k, v in events.items() if k != "cond_aux_events"} == demo
     assert {**arm("lr6e-4"), "lr": demo["lr"]} == demo and arm("lr6e-4")["lr"] == 2 * demo["lr"]
-    assert {**arm("steps4500"), "steps": demo["steps"]} == demo and arm("steps4500")["steps"] == 4500
+    assert demo["steps"] == 4500 and arm("steps4500") == demo   # the shipped config since note 76
+    assert {**arm("steps3000"), "steps": 4500} == demo and arm("steps3000")["steps"] == 3000
 
 
 def test_the_summary_pools_seeds_with_a_wilson_interval(tmp_path):
