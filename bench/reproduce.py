@@ -258,8 +258,9 @@ CLAIMS = (
 )
 
 
-def paired_difference(res: dict, a: tuple[str, str, str], b: tuple[str, str, str]) -> dict | None:
-    """a - b over the seeds both have: mean, 95% t-interval and n (None before two seeds)."""
+def paired_difference(res: dict, a: tuple[str, str, str], b: tuple[str, str, str]) -> dict:
+    """a - b over the seeds both have: n, the mean, and the 95% t-interval's ends lo and hi (None before two seeds;
+    the mean None with no seed)."""
     def by_seed(row: str, name: str, metric: str) -> dict:
         return {e["seed"]: e[metric] for e in res.get(row, {}).get(name, []) if metric in e and "seed" in e}
 
