@@ -89,6 +89,10 @@ ARMS = {
     "events": ("the condition regression also on the first 4 steps after every change of the gripper command "
                "(`cond_aux_events`: after a grasp, where the cube goes is a second choice)",
                lambda raw: {**raw, "cond_aux_events": True}),
+    "learned": ("the frames read by the keypoint conv encoder trained with the head (`frames = \"learned\"`: a "
+                "4-layer conv stack, stride 4, 16 spatial-softmax keypoints per camera, as robomimic and Diffusion "
+                "Policy read theirs) in place of the raw 6 x 6-pixel patches: where a cube lies in the wrist view is "
+                "an image position, which the softmax gives directly", lambda raw: {**raw, "frames": "learned"}),
     "lr6e-4": ("twice the learning rate (6e-4; the same warm-up and cosine; note 76 ran it on the 3000-step config, "
                "whose seeds' action losses were still falling at its end)", lambda raw: {**raw, "lr": 6e-4}),
     "steps4500": ("4500 steps (the cosine over them): 1.5x the config's before note 76, the shipped one's since",

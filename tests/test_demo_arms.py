@@ -60,6 +60,8 @@ def test_the_arms_change_what_they_say(tmp_path):
     events = arm("events")
     assert events["cond_aux_events"] is True and not demo.get("cond_aux_events")
     assert {k: v for k, v in events.items() if k != "cond_aux_events"} == demo
+    assert arm("learned")["frames"] == "learned" and demo["frames"] == "patches"
+    assert {**arm("learned"), "frames": "patches"} == demo
     assert {**arm("lr6e-4"), "lr": demo["lr"]} == demo and arm("lr6e-4")["lr"] == 2 * demo["lr"]
     assert demo["steps"] == 4500 and arm("steps4500") == demo   # the shipped config since note 76
     assert {**arm("steps3000"), "steps": 4500} == demo and arm("steps3000")["steps"] == 3000
