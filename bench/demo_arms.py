@@ -67,6 +67,28 @@ def detached(raw: dict) -> dict:
     return raw
 
 
+PICK_TASKS = ("pick_place_bowl", "stack_cube")
+
+
+def pick_shards(root: str | Path) -> list[int]:
+    """The manifest indices of the shards holding any episode of a pick task (a DustBench recording's episode is
+    its log's name, `<task>_<index>`; a shard at a task's edge holds some of the neighbouring task too)."""
+    from dustdata.shards.manifest import read_episodes
+
+    index = {s["path"]: i for i, s in enumerate(json.loads((Path(root) / "manifest.json").read_text())["shards"])}
+    return sorted({index[e["shard"]] for e in read_episodes(root)
+                   if Path(e["source"]).stem.rsplit("_", 1)[0] in PICK_TASKS})
+
+
+def picks_up(raw: dict) -> dict:
+    """The later-steps half of every batch split between the robot's whole data and its pick tasks' shards
+    (a `subset` entry): robot 1.5, picks 1.5, starts 3 (unchanged)."""
+    whole = next(e for e in raw["data"] if e["path"] == robot_path(raw) and "starts" not in e)
+    whole["weight"] /= 2
+    raw["data"].insert(1, {"path": whole["path"], "weight": whole["weight"], "subset": pick_shards(whole["path"])})
+    return raw
+
+
 def human(raw: dict) -> dict:
     return with_free(raw, "human")
 
@@ -93,6 +115,10 @@ ARMS = {
                 "4-layer conv stack, stride 4, 16 spatial-softmax keypoints per camera, as robomimic and Diffusion "
                 "Policy read theirs) in place of the raw 6 x 6-pixel patches: where a cube lies in the wrist view is "
                 "an image position, which the softmax gives directly", lambda raw: {**raw, "frames": "learned"}),
+    "picks": ("the pick tasks' later steps drawn more: the half of every batch that is not episode starts split "
+              "between the robot's whole data and the shards of its two pick tasks (`subset`), so their later steps "
+              "are ~37% of a batch instead of ~24% and the other tasks' ~13% instead of ~26% (note 77: the picks "
+              "underfit their own training data at 4500 steps)", picks_up),
     "lr6e-4": ("twice the learning rate (6e-4; the same warm-up and cosine; note 76 ran it on the 3000-step config, "
                "whose seeds' action losses were still falling at its end)", lambda raw: {**raw, "lr": 6e-4}),
     "steps4500": ("4500 steps (the cosine over them): 1.5x the config's before note 76, the shipped one's since",

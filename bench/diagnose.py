@@ -59,6 +59,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
+from phase_fit import chunk_errors, ensure_relative_stats  # noqa: E402  (bench/)
 from pipelines.demo import FULL, ROBOT, Source, prepare  # noqa: E402
 
 BASE = REPO / "bench" / "configs" / "joint_v1.toml"   # what every variant changes (the demo's finetune until note 72)
@@ -552,13 +553,6 @@ def wall_of(run: Path) -> str:
     return (run / "wall_s.txt").read_text().strip() + (f" ({kind})" if kind else "")
 
 
-def ensure_relative_stats(root: Path) -> None:
-    from dustdata import stats
-
-    if not all("action_relative" in e for e in json.loads((root / "stats.json").read_text())["embodiments"].values()):
-        stats.write(root, stats.compute(root))
-
-
 def closed_loop(out: Path, run: Path, episodes: int, exec_horizon: int | None = None, weights: str = "auto",
                 ensemble: float | None = None, noise: str = "fresh", guidance: float = 1.0) -> dict:
     """The run on the evaluation seeds; exec_horizon None is the evaluator's default (k // 2, or 1 with
@@ -876,40 +870,16 @@ def open_loop(out: Path, run: Path, held_out: Path, batches: int = 30) -> float:
     """Mean squared error of 4-step sampled chunks vs the recorded ones on held-out demos (normalized); beside it
     (`mse_rolled`) the same with every sample's frames (its frame tokens, or its pixels for a learned encoder;
     for a privileged run its whole scene) taken from the next sample of the batch: how much the policy reads them."""
-    import torch
-
     from pipelines import checkpoint
-    from pipelines.config import TrainConfig
-    from pipelines.data import make_loader
-    from pipelines.policy import Policy
-    from pipelines.train import mixture_spec
 
     path = out / "diagnose" / f"openloop-{run.name}.json"
     if path.exists() and "mse_rolled" in json.loads(path.read_text()):
         return json.loads(path.read_text())["mse"]
-    cfg = TrainConfig(**{k: v for k, v in json.loads((run / "run.json").read_text())["config"].items()})
-    cfg.frame_shift = 0   # held-out frames as the policy sees them, not augmented
-    if cfg.action_frame == "relative":
-        ensure_relative_stats(held_out)
-    spec = mixture_spec(cfg, [{"path": str(held_out)}])
-    lay = spec.layout
-    rows = lay.tokens if lay.scene is not None else len(lay.cameras) * lay.frame_tokens
-    model = Policy.load(run).model
     sums = {"mse": [0.0, 0], "mse_rolled": [0.0, 0]}
-    with torch.no_grad():
-        for _, batch in zip(range(batches), make_loader(spec, 32, num_workers=0, seed=3)):
-            for name in sums:
-                b = dict(batch)
-                if name == "mse_rolled":
-                    if "pixels" in b:
-                        b["pixels"] = b["pixels"].roll(1, 0)
-                    else:
-                        for key in ("cond", "cond_mask"):
-                            b[key] = torch.cat([b[key][:, :rows].roll(1, 0), b[key][:, rows:]], 1)
-                a = model.sample(b, steps=4, generator=torch.Generator().manual_seed(0))["action"]
-                m = b["action_mask"]
-                sums[name][0] += float(((a - b["action"]) ** 2)[m].sum())
-                sums[name][1] += int(m.sum())
+    for _, (_, _, own, other, values) in zip(range(batches), chunk_errors(run, held_out, seed=3)):
+        for name, err in (("mse", own), ("mse_rolled", other)):
+            sums[name][0] += float(err.sum())
+            sums[name][1] += int(values.sum())
     got = {k: v[0] / v[1] for k, v in sums.items()}
     save(path, {"run": str(run), "held_out": str(held_out), "checkpoint": str(checkpoint.resolve(run)),
                 **got, "values": sums["mse"][1]})

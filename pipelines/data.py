@@ -54,7 +54,7 @@ import logging
 import math
 import multiprocessing
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -76,7 +76,7 @@ VLM_CONDITIONS = ("vlm", "vlm_live")
 SCENE_MEMBER = "privileged.npy"
 COND_MEMBER = "cond.npy"
 DEFAULT_SHUFFLE = 1000
-ENTRY_KEYS = {"path", "weight", "shards", "starts", "actions"}
+ENTRY_KEYS = {"path", "weight", "shards", "subset", "starts", "actions"}
 # What makes two datasets' embeddings one space: the tower's weights and output, and the text model's.
 VISION_KEYS = ("name", "weights_sha256", "dim", "pooling", "tokens", "input_size")
 
@@ -153,10 +153,13 @@ class MixtureSpec:
                     action_frame: str = "absolute", pixels: tuple[int, int] | None = None,
                     shift: int = 0, trim_end: int = 0) -> "MixtureSpec":
         """entries: [{"path": dir or [dirs], "weight": w (default 1), "shards": [urls] (optional),
-        "starts": n (optional), "actions": false (optional)}, ...].
+        "subset": [shard indices] (optional), "starts": n (optional), "actions": false (optional)}, ...].
 
         An entry's datasets share its weight (their shards are pooled). `shards` replaces one dataset's
         shard files by URLs webdataset opens (`pipe:...`, `file:...`), one per manifest shard, in order.
+        `subset = [i, ...]` draws only those of one dataset's shards (0-based manifest indices, as `dustdata
+        inspect` lists them): listed beside the same dataset's whole entry, it oversamples some tasks or episodes,
+        e.g. the shards that hold the hardest task's demos.
         `starts = n` draws only each episode's first n samples (t < n): listed beside the same datasets' whole
         entry, it oversamples the steps where a policy makes its choice (which object the instruction names)
         with more samples rather than a louder loss (`start_weight`).
@@ -308,11 +311,35 @@ def _source(i: int, entry: dict, condition: str) -> _Source:
     actions = entry.get("actions", True)
     if not isinstance(actions, bool):
         raise LoaderError(f"mixture entry {i} ({paths[0]}): actions must be true or false, got {actions!r}")
-    source = _Source([_open(Path(p), entry.get("shards"), condition) for p in paths], weight, starts, actions)
+    datasets = [_open(Path(p), entry.get("shards"), condition) for p in paths]
+    if entry.get("subset") is not None:
+        datasets = [_subset(i, datasets, entry["subset"])]
+    source = _Source(datasets, weight, starts, actions)
     if starts and not sum(n for _, _, n in source.shard_sizes()):
         raise LoaderError(f"mixture entry {i} ({paths[0]}): starts={starts} draws episode starts, and its manifests "
                           f"list no episodes")
     return source
+
+
+def _subset(i: int, datasets: list[_Dataset], subset) -> _Dataset:
+    """One dataset with only the shards at the manifest indices `subset` (a mixture entry's "subset")."""
+    if len(datasets) != 1:
+        raise LoaderError(f"mixture entry {i}: 'subset' lists one dataset's shard indices; give one path")
+    d = datasets[0]
+    n = len(d.samples)
+    if (not isinstance(subset, (list, tuple)) or not subset
+            or any(isinstance(j, bool) or not isinstance(j, int) for j in subset)):
+        raise LoaderError(f"mixture entry {i} ({d.root}): subset must be a non-empty list of shard indices, "
+                          f"got {subset!r}")
+    bad = [j for j in subset if not 0 <= j < n]
+    if bad:
+        raise LoaderError(f"mixture entry {i} ({d.root}): subset index {bad[0]} is out of range: the manifest lists "
+                          f"{n} shards (0..{n - 1})")
+    if len(set(subset)) != len(subset):
+        raise LoaderError(f"mixture entry {i} ({d.root}): subset lists a shard twice")
+    keep = sorted(subset)
+    return replace(d, urls=[d.urls[j] for j in keep], samples=[d.samples[j] for j in keep],
+                   sha256=[d.sha256[j] for j in keep], episodes=[d.episodes[j] for j in keep])
 
 
 def _open(root: Path, shards: list[str] | None, condition: str) -> _Dataset:

@@ -1,6 +1,7 @@
 """bench/demo_arms.py: each arm is the demo's config with one change, written as TOML the trainer reads back."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import tomllib
@@ -8,10 +9,31 @@ from pathlib import Path
 
 import pytest
 
+from dustdata.convert import run, synthetic
+from dustdata.shards.writer import DatasetWriter
 from pipelines.config import load
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 import demo_arms  # noqa: E402
+
+
+TASKS = ("close_drawer", "pick_place_bowl", "pick_place_bowl", "press_button", "stack_cube")
+
+
+def _named(source: str):
+    """A synthetic episode under a DustBench log's name (what a recorded robot episode's source is)."""
+    task, index = source.rsplit("/", 1)[1].removesuffix(".mcap").rsplit("_", 1)
+    ep = next(synthetic.reader("dustbench_cartesian", frames=6, size=(16, 16))(f"synthetic:0:{int(index)}"))
+    return iter([dataclasses.replace(ep, uid=f"{task}_{index}", source=source)])
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """The demo's data folder with a robot dataset of one episode per shard, written by the real writer."""
+    root = tmp_path_factory.mktemp("data")
+    with DatasetWriter(root / "robot", settings={"converter": "synthetic"}, max_shard_samples=6) as w:
+        run([f"/logs/{t}_{i:05d}.mcap" for i, t in enumerate(TASKS)], _named, w)
+    return root
 
 
 def shares(raw: dict) -> dict[str, float]:
@@ -24,25 +46,25 @@ def shares(raw: dict) -> dict[str, float]:
 
 
 @pytest.mark.parametrize("arm", list(demo_arms.ARMS))
-def test_every_arm_is_a_config_the_trainer_reads_back_unchanged(arm, tmp_path):
-    raw = demo_arms.arm_config(arm, tmp_path / "data", tmp_path / arm, seed=3)
+def test_every_arm_is_a_config_the_trainer_reads_back_unchanged(arm, recorded, tmp_path):
+    raw = demo_arms.arm_config(arm, recorded, tmp_path / arm, seed=3)
     text = demo_arms.toml_dump(raw)
     assert tomllib.loads(text) == raw
     cfg = load(base=tomllib.loads(text))
     assert cfg.seed == 3 and cfg.out == str(tmp_path / arm)
-    assert all(Path(e["path"]).parent == tmp_path / "data" for e in cfg.data)
+    assert all(Path(e["path"]).parent == recorded for e in cfg.data)
 
 
-def test_the_arms_change_what_they_say(tmp_path):
-    arm = lambda name: demo_arms.arm_config(name, tmp_path, tmp_path / "r", 0)  # noqa: E731
+def test_the_arms_change_what_they_say(recorded, tmp_path):
+    arm = lambda name: demo_arms.arm_config(name, recorded, tmp_path / "r", 0)  # noqa: E731
     demo, human = arm("demo"), arm("human")
-    assert {e["path"] for e in demo["data"]} == {str(tmp_path / "robot")} and shares(demo)["starts"] == 0.5
+    assert {e["path"] for e in demo["data"]} == {str(recorded / "robot")} and shares(demo)["starts"] == 0.5
     # the demo's mixture until note 75: robot 3, the hand 1 (action-free), starts 4
     assert [(Path(e["path"]).name, e["weight"], e.get("actions", True), e.get("starts")) for e in human["data"]] == \
         [("robot", 3.0, True, None), ("human", 1.0, False, None), ("robot", 4.0, True, 4)]
     video = arm("human_video")
     assert video["data"][:-1] == human["data"]
-    assert video["data"][-1] == {"path": str(tmp_path / "video"), "weight": 1.0, "actions": False}
+    assert video["data"][-1] == {"path": str(recorded / "video"), "weight": 1.0, "actions": False}
     b36 = arm("human_b36")
     # 32 of 36 rows carry actions on average, as 32 of 32 do without the hand
     assert b36["batch_size"] * (1 - shares(b36)["free"]) == pytest.approx(32)
@@ -53,7 +75,7 @@ def test_the_arms_change_what_they_say(tmp_path):
     rows = {k: v * added["batch_size"] for k, v in shares(added).items()}
     assert rows == pytest.approx({"acting": 16, "starts": 16, "free": 4})
     free = arm("robot_free")
-    assert {e["path"] for e in free["data"]} == {str(tmp_path / "robot")}
+    assert {e["path"] for e in free["data"]} == {str(recorded / "robot")}
     assert [(e["weight"], e.get("actions")) for e in free["data"]] == [(e["weight"], e.get("actions"))
                                                                        for e in human["data"]]
     assert arm("human_detached")["arch"]["free_cond_grad"] is False and "free_cond_grad" not in human["arch"]
@@ -65,6 +87,12 @@ def test_the_arms_change_what_they_say(tmp_path):
     assert {**arm("lr6e-4"), "lr": demo["lr"]} == demo and arm("lr6e-4")["lr"] == 2 * demo["lr"]
     assert demo["steps"] == 4500 and arm("steps4500") == demo   # the shipped config since note 76
     assert {**arm("steps3000"), "steps": 4500} == demo and arm("steps3000")["steps"] == 3000
+    # the pick tasks' shards (1, 2 and 4: one episode each) beside the whole robot data, the starts half kept
+    picks = arm("picks")
+    assert [(e["weight"], e.get("subset"), e.get("starts")) for e in picks["data"]] == \
+        [(1.5, None, None), (1.5, [1, 2, 4], None), (3.0, None, 4)]
+    assert {e["path"] for e in picks["data"]} == {str(recorded / "robot")} and shares(picks)["starts"] == 0.5
+    assert {**picks, "data": demo["data"]} == demo
 
 
 def test_the_summary_pools_seeds_with_a_wilson_interval(tmp_path):

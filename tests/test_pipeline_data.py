@@ -302,6 +302,33 @@ def test_a_starts_entry_draws_each_episodes_first_steps_with_their_own_pairs(dat
             MixtureSpec.from_config([{"path": str(data.six), "starts": bad}])
 
 
+def test_a_subset_entry_draws_only_its_shards_and_oversamples_them_beside_the_whole(data):
+    whole = MixtureSpec.from_config([{"path": str(data.six)}], vision_grid=4)
+    sub = MixtureSpec.from_config([{"path": str(data.six), "subset": [4, 1]}], vision_grid=4)
+    shard_of = {e["uid"]: int(e["shard"].rsplit("-", 1)[1].split(".")[0]) for e in read_episodes(data.six)}
+    assert sub.samples == 20 and sub.fingerprint != whole.fingerprint
+    got = take(sub, 5, batch_size=8)
+    assert {shard_of[episode_of(k)] for b in got for k in b["keys"]} == {1, 4}
+    by_key = {}   # each drawn sample is the one the whole stream gives under its key
+    for b in take(whole, 12, batch_size=10):
+        for i, k in enumerate(b["keys"]):
+            by_key[k] = {n: v[i] for n, v in b.items() if torch.is_tensor(v)}
+    assert all(torch.equal(v[i], by_key[k][n]) for b in got for i, k in enumerate(b["keys"])
+               for n, v in b.items() if torch.is_tensor(v))
+    # beside the whole entry at equal weight: shards 1 and 4 give half the draws plus a third of the other half
+    both = MixtureSpec.from_config([{"path": str(data.six)}, {"path": str(data.six), "subset": [1, 4]}],
+                                   vision_grid=4)
+    shards = [shard_of[episode_of(k)] for b in take(both, 40, batch_size=16) for k in b["keys"]]
+    assert np.mean(np.isin(shards, [1, 4])) == pytest.approx(0.5 + 0.5 / 3, abs=0.06)
+    assert same(take(both, 12, batch_size=7, seed=3)[9:], take(both, 3, batch_size=7, seed=3, start_batch=9))
+    for bad, says in (([6], "index 6 is out of range: the manifest lists 6 shards"), ([1, 1], "a shard twice"),
+                      ([], "non-empty list"), ("1", "non-empty list"), ([True], "non-empty list")):
+        with pytest.raises(LoaderError, match=says):
+            MixtureSpec.from_config([{"path": str(data.six), "subset": bad}])
+    with pytest.raises(LoaderError, match="one dataset's shard indices"):
+        MixtureSpec.from_config([{"path": [str(data.six), str(data.franka)], "subset": [0]}])
+
+
 def test_an_entry_without_actions_keeps_its_frames_and_future_and_masks_its_actions(data):
     spec = MixtureSpec.from_config([{"path": str(data.franka)}, {"path": str(data.widowx), "actions": False}],
                                    vision_grid=4)

@@ -1,0 +1,78 @@
+"""bench/phase_fit.py: a trained run's open-loop error by task and phase, with another sample's frames beside it;
+pooled over every sample it is bench/diagnose.py's open-loop stage."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+import phase_fit  # noqa: E402
+
+
+def test_a_task_is_the_uid_without_its_index_and_hash_and_a_phase_a_step_range():
+    assert phase_fit.task_of("pick_place_bowl_00012_4b0c9710d8_7") == "pick_place_bowl"
+    assert phase_fit.task_of("synthetic_000_00001_3") == "synthetic"
+    assert phase_fit.task_of("episode_3") == "episode"
+    assert [phase_fit.phase_of(t, [4, 14]) for t in (0, 3, 4, 13, 14, 40)] == \
+        ["t0-3", "t0-3", "t4-13", "t4-13", "t14+", "t14+"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    from pipelines.config import load
+    from pipelines.train import Trainer
+    from test_pipeline_data import build
+
+    root = tmp_path_factory.mktemp("fit")
+    data = build(root / "cart", "dustbench_cartesian", episodes=2, frames=10)
+    run = root / "run"
+    Trainer(load(base={"preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0, "out": str(run),
+                       "data": [{"path": str(data)}], "frames": "patches", "frame_size": 32, "patch_grid": 2,
+                       "patch_pool": 4, "action_frame": "relative"})).fit()
+    return run, data
+
+
+def test_the_fit_is_split_by_task_and_phase_and_pools_to_the_open_loop_stage(trained, tmp_path):
+    run, data = trained
+    got = phase_fit.measure(run, data, samples=64, bins=[3, 6], seed=3)
+    fit = got["fit"]
+    assert set(fit) == {"synthetic", "all"} and got["samples"] == 64
+    assert set(fit["all"]) == {"t0-2", "t3-5", "t6+", "all"}
+    cells = [fit["all"][p] for p in ("t0-2", "t3-5", "t6+")]
+    whole = fit["all"]["all"]
+    assert sum(c["samples"] for c in cells) == whole["samples"] == 64
+    # the pooled error is the value-weighted mean of the phases'; the task's is the whole's (one task)
+    assert whole["own_frames"] == pytest.approx(sum(c["own_frames"] * c["values"] for c in cells) / whole["values"],
+                                                rel=1e-3)
+    assert fit["synthetic"]["all"] == whole
+    for c in (*cells, whole):
+        assert c["own_frames"] > 0 and c["other_frames"] > 0
+        assert c["ratio"] == pytest.approx(c["other_frames"] / c["own_frames"], rel=1e-2)
+        assert len(c["per_dim"]) == 4   # the gantry's x, y, z and gripper
+    # bench/diagnose.py's open-loop stage is the same measure over every sample of its 30 batches
+    import diagnose
+
+    mse = diagnose.open_loop(tmp_path, run, data, batches=2)
+    assert mse == pytest.approx(phase_fit.measure(run, data, samples=64, seed=3)["fit"]["all"]["all"]["own_frames"],
+                                rel=1e-3)
+
+
+def test_the_cli_scores_named_tasks_alone_and_refuses_what_it_cannot_read(trained, tmp_path, monkeypatch, capsys):
+    run, data = trained
+    out = tmp_path / "fit.json"
+    monkeypatch.setattr(sys, "argv", ["phase_fit.py", str(run), "--data", str(data), "--samples", "32",
+                                      "--tasks", "synthetic", "--out", str(out)])
+    assert phase_fit.main() == 0
+    assert json.loads(out.read_text()) == json.loads(capsys.readouterr().out)
+    for argv, says in (([str(run), "--data", str(data), "--tasks", "nope", "--samples", "32"], "no sample of nope"),
+                       ([str(run), "--data", str(data), "--bins", "4,x"], "comma-separated whole numbers"),
+                       ([str(data), "--data", str(data)], "not a training run"),
+                       ([str(run), "--data", str(run)], "not a dataset folder")):
+        monkeypatch.setattr(sys, "argv", ["phase_fit.py", *argv])
+        with pytest.raises(SystemExit):
+            phase_fit.main()
+        assert says in capsys.readouterr().err
