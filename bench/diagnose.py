@@ -876,10 +876,10 @@ def open_loop(out: Path, run: Path, held_out: Path, batches: int = 30) -> float:
     if path.exists() and "mse_rolled" in json.loads(path.read_text()):
         return json.loads(path.read_text())["mse"]
     sums = {"mse": [0.0, 0], "mse_rolled": [0.0, 0]}
-    for _, (_, _, own, other, values) in zip(range(batches), chunk_errors(run, held_out, seed=3)):
-        for name, err in (("mse", own), ("mse_rolled", other)):
+    for _, got in zip(range(batches), chunk_errors(run, held_out, seed=3)):
+        for name, err in (("mse", got["own"]), ("mse_rolled", got["other"])):
             sums[name][0] += float(err.sum())
-            sums[name][1] += int(values.sum())
+            sums[name][1] += int(got["values"].sum())
     got = {k: v[0] / v[1] for k, v in sums.items()}
     save(path, {"run": str(run), "held_out": str(held_out), "checkpoint": str(checkpoint.resolve(run)),
                 **got, "values": sums["mse"][1]})

@@ -1,6 +1,6 @@
 """How well a trained policy fits recorded demos open loop, by task and by phase of the episode.
 
-  python bench/phase_fit.py RUN --data out/demo/data/robot --samples 1200 --bins 4,14,22
+  python bench/phase_fit.py RUN --data out/demo/data/robot --per-task 200 --bins 4,14,22
   python bench/phase_fit.py RUN --data out/demo/data/robot --tasks pick_place_bowl,stack_cube --out fit.json
 
 Each drawn sample's chunk is sampled with 4 denoising steps (the evaluation's default) and scored against the
@@ -8,12 +8,16 @@ recorded chunk: the normalized squared error per action value (the loss's units)
 and divided by the values there. Beside it (`other_frames`) the same with the sample's frames taken from the
 next sample of the batch (its frame tokens, its pixels for a learned or patch encoder, its whole scene for a
 privileged run): the ratio says how much the policy reads its frames in that phase. `per_dim` splits the own
-frames' error over the action's dimensions (for the DustBench gantry: x, y, z, gripper).
+frames' error over the action's dimensions (for the DustBench gantry: x, y, z, gripper), and `sign_wrong` gives,
+for each binary dim (a gripper command, -1 or 1 normalized), the share of its values sampled on the wrong side of
+0: the command the robot would execute wrong (a squared error of 0.25 there can be a timing miss or a hedge).
 
 A task is an episode's uid without its trailing index and hash (a DustBench recording's `<task>_<index>_<hash>`);
 a phase is the sample's control step in its episode, cut at --bins (4,14,22: the first 4 steps, 4-13, 14-21,
-22 on). The samples come from the run's own mixture settings over --data (shuffled, seed --seed), so on the
-run's training data this measures the fit and on held-out demos the generalization. `bench/diagnose.py`'s
+22 on). The samples come from the run's own mixture settings over --data (shuffled, seed --seed), the first
+--per-task of each task the stream gives (the stream reads whole shards, and a shard holds one task's episodes,
+so a plain count would score the few tasks of its first shards); on the run's training data this measures the
+fit and on held-out demos the generalization. `bench/diagnose.py`'s
 open-loop stage is the same measure pooled over every sample. Out: JSON on stdout (and --out).
 """
 from __future__ import annotations
@@ -45,9 +49,12 @@ def ensure_relative_stats(root: Path) -> None:
 
 def chunk_errors(run: Path, data: Path, seed: int = 3, keep=None):
     """Per batch of the run's mixture over `data` (32 samples, shuffled with `seed`), the rows `keep(key)` allows
-    (default all): (keys, t, err_own [B, D], err_other [B, D], values [B, D]), each error the summed squared
-    difference over the chunk's steps of a 4-step sampled chunk against the recorded one (normalized units);
-    None for a batch with fewer than two rows kept. Endless: the caller stops."""
+    (default all): {"keys", "t", "own", "other", "values", "flips", "binary"}; own and other [B, D] are the summed
+    squared differences over the chunk's steps of a 4-step sampled chunk against the recorded one (normalized
+    units), with the sample's frames and with the next sample's; values [B, D] the recorded values they cover;
+    flips [B, D] how many of a binary dim's values (a gripper command) the own chunk has on the wrong side of 0,
+    binary [B, D] which dims are binary. None for a batch with fewer than two rows kept. Endless: the caller
+    stops."""
     import torch
 
     from pipelines.config import TrainConfig
@@ -63,6 +70,11 @@ def chunk_errors(run: Path, data: Path, seed: int = 3, keep=None):
     lay = spec.layout
     rows = lay.tokens if lay.scene is not None else len(lay.cameras) * lay.frame_tokens
     model = Policy.load(run).model
+    ids = {e["id"]: e for e in spec.normalizer.embodiments.values()}
+    binary = torch.zeros(max(ids) + 1, spec.action_dim, dtype=torch.bool)
+    for i, e in ids.items():
+        norm = e["action"]["norm"]
+        binary[i, :len(norm)] = torch.tensor([n == "binary" for n in norm], dtype=torch.bool)
     with torch.no_grad():
         for batch in make_loader(spec, 32, num_workers=0, seed=seed):
             if keep is not None:
@@ -72,7 +84,7 @@ def chunk_errors(run: Path, data: Path, seed: int = 3, keep=None):
                     continue
                 it = torch.tensor(idx)
                 batch = {k: (v[it] if torch.is_tensor(v) else [v[i] for i in idx]) for k, v in batch.items()}
-            errs = []
+            errs, flips = [], None
             for other in (False, True):
                 b = dict(batch)
                 if other:
@@ -84,7 +96,11 @@ def chunk_errors(run: Path, data: Path, seed: int = 3, keep=None):
                 a = model.sample(b, steps=4, generator=torch.Generator().manual_seed(0))["action"]
                 m = b["action_mask"].float()
                 errs.append((((a - b["action"]) ** 2) * m).sum(1))
-            yield batch["keys"], batch["t"].tolist(), errs[0], errs[1], batch["action_mask"].float().sum(1)
+                if flips is None:
+                    flips = (((a > 0) != (b["action"] > 0)).float() * m).sum(1)
+            bin_ = binary[batch["embodiment"]]
+            yield {"keys": batch["keys"], "t": batch["t"].tolist(), "own": errs[0], "other": errs[1],
+                   "values": batch["action_mask"].float().sum(1), "flips": flips * bin_, "binary": bin_}
 
 
 def phase_of(t: int, bins: list[int]) -> str:
@@ -95,32 +111,44 @@ def phase_of(t: int, bins: list[int]) -> str:
     return f"t{bins[-1]}+"
 
 
-def measure(run: Path, data: Path, samples: int = 1200, bins=(4, 14, 22), tasks=None, seed: int = 7) -> dict:
+def measure(run: Path, data: Path, per_task: int = 200, bins=(4, 14, 22), tasks=None, seed: int = 7) -> dict:
     import torch
 
+    from dustdata.shards.manifest import read_episodes
+
     bins = sorted(int(b) for b in bins)
-    keep = None if not tasks else (lambda k: task_of(k) in tasks)
+    present = {task_of(e["uid"] + "_0") for e in read_episodes(data)}
+    wanted = present if not tasks else present & set(tasks)
+    kept = dict.fromkeys(wanted, 0)
+
+    def keep(key: str) -> bool:
+        task = task_of(key)
+        if kept.get(task, per_task) >= per_task:
+            return False
+        kept[task] += 1
+        return True
+
+    total = json.loads((data / "manifest.json").read_text())["totals"]["samples"]
     acc: dict = {}
-    seen = 0
     for scanned, got in enumerate(chunk_errors(run, data, seed=seed, keep=keep)):
-        if scanned >= 20 * max(1, samples // 32):   # --tasks names too few of the data's samples (or none)
+        if got is not None:
+            for i, (k, t) in enumerate(zip(got["keys"], got["t"])):
+                for group in ((task_of(k), phase_of(t, bins)), (task_of(k), "all"), ("all", phase_of(t, bins)),
+                              ("all", "all")):
+                    zero = torch.zeros_like(got["own"][i])
+                    a = acc.setdefault(group, {"n": 0, "own": zero, "other": 0.0, "values": zero.clone(),
+                                               "flips": zero.clone(), "binary": zero.clone()})
+                    a["n"] += 1
+                    a["other"] += float(got["other"][i].sum())
+                    for name in ("own", "values", "flips"):
+                        a[name] += got[name][i]
+                    a["binary"] += got["values"][i] * got["binary"][i]
+        # every task has its quota, or the stream has been through the data once (a task with fewer samples)
+        if not wanted or min(kept.values()) >= per_task or (scanned + 1) * 32 >= max(1.5 * total,
+                                                                                      2 * per_task * len(wanted)):
             break
-        if got is None:
-            continue
-        keys, ts, own, other, values = got
-        for i, (k, t) in enumerate(zip(keys, ts)):
-            for group in ((task_of(k), phase_of(t, bins)), (task_of(k), "all"), ("all", phase_of(t, bins)),
-                          ("all", "all")):
-                a = acc.setdefault(group, {"n": 0, "own": torch.zeros_like(own[i]), "other": 0.0,
-                                           "values": torch.zeros_like(values[i])})
-                a["n"] += 1
-                a["own"] += own[i]
-                a["other"] += float(other[i].sum())
-                a["values"] += values[i]
-        seen += len(keys)
-        if seen >= samples:
-            break
-    out: dict = {"run": str(run), "data": str(data), "samples": seen, "bins": bins, "fit": {}}
+    seen = acc.get(("all", "all"), {"n": 0})["n"]
+    out: dict = {"run": str(run), "data": str(data), "samples": seen, "per_task": per_task, "bins": bins, "fit": {}}
     for (task, phase), a in sorted(acc.items(), key=lambda kv: (kv[0][0] == "all", kv[0])):
         n = float(a["values"].sum())
         if n == 0:
@@ -130,7 +158,9 @@ def measure(run: Path, data: Path, samples: int = 1200, bins=(4, 14, 22), tasks=
         out["fit"].setdefault(task, {})[phase] = {
             "samples": a["n"], "values": int(n), "own_frames": round(own, 5), "other_frames": round(a["other"] / n, 5),
             "ratio": round(a["other"] / n / own, 3) if own > 0 else None,
-            "per_dim": [round(x, 5) for x, v in zip(per_dim, a["values"].tolist()) if v > 0]}
+            "per_dim": [round(x, 5) for x, v in zip(per_dim, a["values"].tolist()) if v > 0],
+            # of each binary dim's values (a gripper command), the share sampled on the wrong side: open for closed
+            "sign_wrong": [round(f / b, 4) for f, b in zip(a["flips"].tolist(), a["binary"].tolist()) if b > 0]}
     return out
 
 
@@ -139,7 +169,7 @@ def main() -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     p.add_argument("run", type=Path, help="a training run (its latest checkpoint)")
     p.add_argument("--data", type=Path, required=True, help="an embedded dataset folder (its demos are scored)")
-    p.add_argument("--samples", type=int, default=1200, help="samples scored (default 1200)")
+    p.add_argument("--per-task", type=int, default=200, help="samples scored per task (default 200)")
     p.add_argument("--bins", default="4,14,22", help="control steps where a phase ends (default 4,14,22)")
     p.add_argument("--tasks", default="", help="comma-separated tasks to score alone (default: every task)")
     p.add_argument("--seed", type=int, default=7, help="the loader's shuffle seed (default 7)")
@@ -156,7 +186,9 @@ def main() -> int:
     if not (args.data / "manifest.json").is_file():
         p.error(f"{args.data}: not a dataset folder (no manifest.json)")
     tasks = {t for t in args.tasks.split(",") if t} or None
-    res = measure(args.run, args.data, args.samples, bins, tasks, args.seed)
+    if args.per_task < 2:
+        p.error(f"--per-task: at least 2 samples, got {args.per_task}")
+    res = measure(args.run, args.data, args.per_task, bins, tasks, args.seed)
     if tasks and not res["fit"]:
         p.error(f"no sample of {', '.join(sorted(tasks))} in {args.data}")
     text = json.dumps(res, indent=1)

@@ -157,9 +157,9 @@ class MixtureSpec:
 
         An entry's datasets share its weight (their shards are pooled). `shards` replaces one dataset's
         shard files by URLs webdataset opens (`pipe:...`, `file:...`), one per manifest shard, in order.
-        `subset = [i, ...]` draws only those of one dataset's shards (0-based manifest indices, as `dustdata
-        inspect` lists them): listed beside the same dataset's whole entry, it oversamples some tasks or episodes,
-        e.g. the shards that hold the hardest task's demos.
+        `subset = [i, ...]` draws only those of one dataset's shards (0-based indices into the manifest's
+        `shards`; episodes.parquet names each episode's shard): listed beside the same dataset's whole entry,
+        it oversamples some tasks or episodes, e.g. the shards that hold the hardest task's demos.
         `starts = n` draws only each episode's first n samples (t < n): listed beside the same datasets' whole
         entry, it oversamples the steps where a policy makes its choice (which object the instruction names)
         with more samples rather than a louder loss (`start_weight`).

@@ -38,7 +38,7 @@ def trained(tmp_path_factory):
 
 def test_the_fit_is_split_by_task_and_phase_and_pools_to_the_open_loop_stage(trained, tmp_path):
     run, data = trained
-    got = phase_fit.measure(run, data, samples=64, bins=[3, 6], seed=3)
+    got = phase_fit.measure(run, data, per_task=64, bins=[3, 6], seed=3)
     fit = got["fit"]
     assert set(fit) == {"synthetic", "all"} and got["samples"] == 64
     assert set(fit["all"]) == {"t0-2", "t3-5", "t6+", "all"}
@@ -53,22 +53,24 @@ def test_the_fit_is_split_by_task_and_phase_and_pools_to_the_open_loop_stage(tra
         assert c["own_frames"] > 0 and c["other_frames"] > 0
         assert c["ratio"] == pytest.approx(c["other_frames"] / c["own_frames"], rel=1e-2)
         assert len(c["per_dim"]) == 4   # the gantry's x, y, z and gripper
+        assert len(c["sign_wrong"]) == 1 and 0 <= c["sign_wrong"][0] <= 1   # its gripper command is binary
     # bench/diagnose.py's open-loop stage is the same measure over every sample of its 30 batches
     import diagnose
 
     mse = diagnose.open_loop(tmp_path, run, data, batches=2)
-    assert mse == pytest.approx(phase_fit.measure(run, data, samples=64, seed=3)["fit"]["all"]["all"]["own_frames"],
+    assert mse == pytest.approx(phase_fit.measure(run, data, per_task=64, seed=3)["fit"]["all"]["all"]["own_frames"],
                                 rel=1e-3)
 
 
 def test_the_cli_scores_named_tasks_alone_and_refuses_what_it_cannot_read(trained, tmp_path, monkeypatch, capsys):
     run, data = trained
     out = tmp_path / "fit.json"
-    monkeypatch.setattr(sys, "argv", ["phase_fit.py", str(run), "--data", str(data), "--samples", "32",
+    monkeypatch.setattr(sys, "argv", ["phase_fit.py", str(run), "--data", str(data), "--per-task", "32",
                                       "--tasks", "synthetic", "--out", str(out)])
     assert phase_fit.main() == 0
     assert json.loads(out.read_text()) == json.loads(capsys.readouterr().out)
-    for argv, says in (([str(run), "--data", str(data), "--tasks", "nope", "--samples", "32"], "no sample of nope"),
+    for argv, says in (([str(run), "--data", str(data), "--tasks", "nope"], "no sample of nope"),
+                       ([str(run), "--data", str(data), "--per-task", "1"], "at least 2 samples"),
                        ([str(run), "--data", str(data), "--bins", "4,x"], "comma-separated whole numbers"),
                        ([str(data), "--data", str(data)], "not a training run"),
                        ([str(run), "--data", str(run)], "not a dataset folder")):
@@ -76,3 +78,25 @@ def test_the_cli_scores_named_tasks_alone_and_refuses_what_it_cannot_read(traine
         with pytest.raises(SystemExit):
             phase_fit.main()
         assert says in capsys.readouterr().err
+
+
+def test_a_chunk_with_its_gripper_command_flipped_is_scored_wrong_there_alone(trained, monkeypatch):
+    from pipelines.policy import Policy
+
+    run, data = trained
+    policy = Policy.load(run)
+
+    class Flipped:   # the recorded chunk with the gripper's open and closed swapped, whatever the frames
+        def sample(self, batch, steps, generator):
+            a = batch["action"].clone()
+            a[..., 3] = -a[..., 3]
+            return {"action": a}
+
+    policy.model = Flipped()
+    monkeypatch.setattr(Policy, "load", classmethod(lambda cls, *a, **k: policy))
+    whole = phase_fit.measure(run, data, per_task=32)["fit"]["all"]["all"]
+    assert whole["sign_wrong"] == [1.0]
+    assert whole["per_dim"][:3] == [0.0, 0.0, 0.0] and whole["per_dim"][3] > 0
+    # the error pooled over the four dims (as many values each) is the gripper's over 4; no frames are read
+    assert whole["own_frames"] == pytest.approx(whole["per_dim"][3] / 4, rel=1e-3)
+    assert whole["ratio"] == pytest.approx(1.0)
