@@ -123,6 +123,8 @@ ARMS = {
                "whose seeds' action losses were still falling at its end)", lambda raw: {**raw, "lr": 6e-4}),
     "steps4500": ("4500 steps (the cosine over them): 1.5x the config's before note 76, the shipped one's since",
                   lambda raw: {**raw, "steps": 4500}),
+    "steps9000": ("9000 steps (the cosine over them): twice the shipped config's (note 77: at 4500 the picks underfit "
+                  "their own training data, and fit it better than at 3000)", lambda raw: {**raw, "steps": 9000}),
     "steps3000": ("3000 steps (the cosine over them): the shipped config before note 76, and the base of every arm "
                   "run before it (notes 74-76)", lambda raw: {**raw, "steps": 3000}),
     "human_video_b40": ("`human_video` with each action-free entry's rows added to the batch (40: 32 action rows, "

@@ -7,7 +7,8 @@ Each drawn sample's chunk is sampled with 4 denoising steps (the evaluation's de
 recorded chunk: the normalized squared error per action value (the loss's units), summed per (task, phase)
 and divided by the values there. Beside it (`other_frames`) the same with the sample's frames taken from the
 next sample of the batch (its frame tokens, its pixels for a learned or patch encoder, its whole scene for a
-privileged run): the ratio says how much the policy reads its frames in that phase. `per_dim` splits the own
+privileged run; the loader fills a batch from a block of a few shards, so that is mostly another episode of the
+same task): the ratio says how much the policy reads its frames in that phase. `per_dim` splits the own
 frames' error over the action's dimensions (for the DustBench gantry: x, y, z, gripper), and `sign_wrong` gives,
 for each binary dim (a gripper command, -1 or 1 normalized), the share of its values sampled on the wrong side of
 0: the command the robot would execute wrong (a squared error of 0.25 there can be a timing miss or a hedge).

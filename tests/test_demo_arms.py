@@ -87,6 +87,7 @@ def test_the_arms_change_what_they_say(recorded, tmp_path):
     assert {**arm("lr6e-4"), "lr": demo["lr"]} == demo and arm("lr6e-4")["lr"] == 2 * demo["lr"]
     assert demo["steps"] == 4500 and arm("steps4500") == demo   # the shipped config since note 76
     assert {**arm("steps3000"), "steps": 4500} == demo and arm("steps3000")["steps"] == 3000
+    assert {**arm("steps9000"), "steps": 4500} == demo and arm("steps9000")["steps"] == 9000
     # the pick tasks' shards (1, 2 and 4: one episode each) beside the whole robot data, the starts half kept
     picks = arm("picks")
     assert [(e["weight"], e.get("subset"), e.get("starts")) for e in picks["data"]] == \
