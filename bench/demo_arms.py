@@ -71,13 +71,13 @@ PICK_TASKS = ("pick_place_bowl", "stack_cube")
 
 
 def pick_shards(root: str | Path) -> list[int]:
-    """The manifest indices of the shards holding any episode of a pick task (a DustBench recording's episode is
-    its log's name, `<task>_<index>`; a shard at a task's edge holds some of the neighbouring task too)."""
+    """The manifest indices of the shards holding any episode of a pick task (a DustBench recording's episode
+    uid is `<task>_<index>_<hash>`; a shard at a task's edge holds some of the neighbouring task too)."""
     from dustdata.shards.manifest import read_episodes
+    from phase_fit import episode_task   # bench/
 
     index = {s["path"]: i for i, s in enumerate(json.loads((Path(root) / "manifest.json").read_text())["shards"])}
-    return sorted({index[e["shard"]] for e in read_episodes(root)
-                   if Path(e["source"]).stem.rsplit("_", 1)[0] in PICK_TASKS})
+    return sorted({index[e["shard"]] for e in read_episodes(root) if episode_task(e["uid"]) in PICK_TASKS})
 
 
 def picks_up(raw: dict) -> dict:

@@ -32,12 +32,17 @@ from pathlib import Path
 UID_TASK = re.compile(r"^(.*?)_\d+(?:_[0-9a-f]+)?$")
 
 
-def task_of(key: str) -> str:
-    from dustdata.samples import episode_of
-
-    uid = episode_of(key)
+def episode_task(uid: str) -> str:
+    """An episode's task: its uid without the trailing index and hash (`<task>_<index>_<hash>`)."""
     m = UID_TASK.match(uid)
     return m.group(1) if m else uid
+
+
+def task_of(key: str) -> str:
+    """A sample key's task (its episode's)."""
+    from dustdata.samples import episode_of
+
+    return episode_task(episode_of(key))
 
 
 def ensure_relative_stats(root: Path) -> None:
@@ -118,7 +123,7 @@ def measure(run: Path, data: Path, per_task: int = 200, bins=(4, 14, 22), tasks=
     from dustdata.shards.manifest import read_episodes
 
     bins = sorted(int(b) for b in bins)
-    present = {task_of(e["uid"] + "_0") for e in read_episodes(data)}
+    present = {episode_task(e["uid"]) for e in read_episodes(data)}
     wanted = present if not tasks else present & set(tasks)
     kept = dict.fromkeys(wanted, 0)
 
@@ -136,9 +141,10 @@ def measure(run: Path, data: Path, per_task: int = 200, bins=(4, 14, 22), tasks=
             for i, (k, t) in enumerate(zip(got["keys"], got["t"])):
                 for group in ((task_of(k), phase_of(t, bins)), (task_of(k), "all"), ("all", phase_of(t, bins)),
                               ("all", "all")):
-                    zero = torch.zeros_like(got["own"][i])
-                    a = acc.setdefault(group, {"n": 0, "own": zero, "other": 0.0, "values": zero.clone(),
-                                               "flips": zero.clone(), "binary": zero.clone()})
+                    if group not in acc:
+                        acc[group] = {"n": 0, "other": 0.0, **{name: torch.zeros_like(got["own"][i])
+                                                                for name in ("own", "values", "flips", "binary")}}
+                    a = acc[group]
                     a["n"] += 1
                     a["other"] += float(got["other"][i].sum())
                     for name in ("own", "values", "flips"):

@@ -24,7 +24,7 @@ def _named(source: str):
     """A synthetic episode under a DustBench log's name (what a recorded robot episode's source is)."""
     task, index = source.rsplit("/", 1)[1].removesuffix(".mcap").rsplit("_", 1)
     ep = next(synthetic.reader("dustbench_cartesian", frames=6, size=(16, 16))(f"synthetic:0:{int(index)}"))
-    return iter([dataclasses.replace(ep, uid=f"{task}_{index}", source=source)])
+    return iter([dataclasses.replace(ep, uid=f"{task}_{index}_4b0c9710d8", source=source)])
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ def test_a_task_is_the_uid_without_its_index_and_hash_and_a_phase_a_step_range()
     assert phase_fit.task_of("pick_place_bowl_00012_4b0c9710d8_7") == "pick_place_bowl"
     assert phase_fit.task_of("synthetic_000_00001_3") == "synthetic"
     assert phase_fit.task_of("episode_3") == "episode"
+    assert phase_fit.episode_task("stack_cube_00003_0a1b") == "stack_cube" and phase_fit.episode_task("ep") == "ep"
     assert [phase_fit.phase_of(t, [4, 14]) for t in (0, 3, 4, 13, 14, 40)] == \
         ["t0-3", "t0-3", "t4-13", "t4-13", "t14+", "t14+"]
 
