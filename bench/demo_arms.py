@@ -127,6 +127,9 @@ ARMS = {
                   "their own training data, and fit it better than at 3000)", lambda raw: {**raw, "steps": 9000}),
     "steps3000": ("3000 steps (the cosine over them): the shipped config before note 76, and the base of every arm "
                   "run before it (notes 74-76)", lambda raw: {**raw, "steps": 3000}),
+    "shift0": ("no random shift of the training frames (`frame_shift = 0`, the config's default 4): on the side camera "
+               "a pixel is ~0.7 cm at the table, so a 4-pixel shift moves where a cube appears by up to ~2.8 cm, more "
+               "than the ~1 cm the picks need (DIAGNOSIS.md section 8)", lambda raw: {**raw, "frame_shift": 0}),
     "human_video_b40": ("`human_video` with each action-free entry's rows added to the batch (40: 32 action rows, "
                         "4 of the hand's, 4 of the video's)", lambda raw: action_rows_kept(with_video(human(raw)))),
 }

@@ -17,13 +17,15 @@ A task is an episode's uid without its trailing index and hash (a DustBench reco
 a phase is the sample's control step in its episode, cut at --bins (4,14,22: the first 4 steps, 4-13, 14-21,
 22 on). The samples come from the run's own mixture settings over --data (shuffled, seed --seed), the first
 --per-task of each task the stream gives (the stream reads whole shards, and a shard holds one task's episodes,
-so a plain count would score the few tasks of its first shards); on the run's training data this measures the
+so a plain count would score the few tasks of its first shards); the actions are normalized with the run's own
+statistics (its checkpoint's), whatever the data's stats.json says. On the run's training data this measures the
 fit and on held-out demos the generalization. `bench/diagnose.py`'s
 open-loop stage is the same measure pooled over every sample. Out: JSON on stdout (and --out).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import sys
@@ -72,10 +74,13 @@ def chunk_errors(run: Path, data: Path, seed: int = 3, keep=None):
     cfg.frame_shift = 0   # the frames as the policy sees them at evaluation, not augmented
     if cfg.action_frame == "relative":
         ensure_relative_stats(data)
-    spec = mixture_spec(cfg, [{"path": str(data)}])
+    policy = Policy.load(run)
+    # normalized with the run's own statistics, not the data's: on held-out demos those differ a little, and the
+    # policy's units are its training data's
+    spec = dataclasses.replace(mixture_spec(cfg, [{"path": str(data)}]), normalizer=policy.normalizer)
     lay = spec.layout
     rows = lay.tokens if lay.scene is not None else len(lay.cameras) * lay.frame_tokens
-    model = Policy.load(run).model
+    model = policy.model
     ids = {e["id"]: e for e in spec.normalizer.embodiments.values()}
     binary = torch.zeros(max(ids) + 1, spec.action_dim, dtype=torch.bool)
     for i, e in ids.items():

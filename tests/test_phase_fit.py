@@ -63,6 +63,26 @@ def test_the_fit_is_split_by_task_and_phase_and_pools_to_the_open_loop_stage(tra
                                 rel=1e-3)
 
 
+def test_held_out_demos_are_scored_in_the_runs_own_units(trained, tmp_path):
+    """Demos the run never saw carry their own statistics; the policy's units are its training data's, so the
+    score must not move when only a dataset's stats.json differs."""
+    import shutil
+
+    run, data = trained
+    held = tmp_path / "held"
+    shutil.copytree(data, held)
+    stats = json.loads((held / "stats.json").read_text())
+    for e in stats["embodiments"].values():
+        for part in ("action", "action_relative", "state"):
+            for lo, hi in (("min", "max"), ("q01", "q99")):   # every range three times as wide, the std too
+                e[part][lo], e[part][hi] = [2 * a - b for a, b in zip(e[part][lo], e[part][hi])], \
+                    [2 * b - a for a, b in zip(e[part][lo], e[part][hi])]
+            e[part]["std"] = [3.0 * v for v in e[part]["std"]]
+    (held / "stats.json").write_text(json.dumps(stats))
+    assert phase_fit.measure(run, held, per_task=32, seed=3)["fit"] == \
+        phase_fit.measure(run, data, per_task=32, seed=3)["fit"]
+
+
 def test_the_cli_scores_named_tasks_alone_and_refuses_what_it_cannot_read(trained, tmp_path, monkeypatch, capsys):
     run, data = trained
     out = tmp_path / "fit.json"
