@@ -130,6 +130,11 @@ ARMS = {
     "shift0": ("no random shift of the training frames (`frame_shift = 0`, the config's default 4): on the side camera "
                "a pixel is ~0.7 cm at the table, so a 4-pixel shift moves where a cube appears by up to ~2.8 cm, more "
                "than the ~1 cm the picks need (DIAGNOSIS.md section 8)", lambda raw: {**raw, "frame_shift": 0}),
+    "pool12": ("each cell read at 12 x 12 pixels instead of 6 x 6 (`patch_pool = 12`: the frame at 48 x 48, the same "
+               "16 tokens per camera): a cube on the side camera is ~1.5 pixels wide at 24 x 24",
+               lambda raw: {**raw, "patch_pool": 12}),
+    "shift0_pool12": ("`shift0` and `pool12` together: finer cells without the shift that moves a cube by more than "
+                      "a cell's pixel", lambda raw: {**raw, "frame_shift": 0, "patch_pool": 12}),
     "human_video_b40": ("`human_video` with each action-free entry's rows added to the batch (40: 32 action rows, "
                         "4 of the hand's, 4 of the video's)", lambda raw: action_rows_kept(with_video(human(raw)))),
 }

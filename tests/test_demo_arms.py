@@ -90,6 +90,8 @@ def test_the_arms_change_what_they_say(recorded, tmp_path):
     assert {**arm("steps9000"), "steps": 4500} == demo and arm("steps9000")["steps"] == 9000
     assert arm("shift0")["frame_shift"] == 0 and "frame_shift" not in demo   # the config's default 4 otherwise
     assert {k: v for k, v in arm("shift0").items() if k != "frame_shift"} == demo
+    assert {**arm("pool12"), "patch_pool": 6} == demo and arm("pool12")["patch_pool"] == 12
+    assert arm("shift0_pool12") == {**arm("shift0"), "patch_pool": 12}
     # the pick tasks' shards (1, 2 and 4: one episode each) beside the whole robot data, the starts half kept
     picks = arm("picks")
     assert [(e["weight"], e.get("subset"), e.get("starts")) for e in picks["data"]] == \

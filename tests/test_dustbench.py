@@ -175,6 +175,56 @@ def test_expert_is_reproducible_and_its_noise_changes_the_actions():
     assert not np.array_equal(actions(0.0, 1), actions(0.01, 1))
 
 
+def test_disturbances_push_the_robot_off_the_path_and_leave_the_experts_commands_as_they_were():
+    env = make_env("pick_place_bowl", CART, seed=4)
+
+    def run(disturb):
+        obs = env.reset(render=False)
+        expert = make_expert(env, record.NOISE, 4, disturb)
+        acts, execs, states, done, info = [], [], [], False, {}
+        while not done:
+            acts.append(expert.act(obs))
+            execs.append(expert.executed)
+            states.append(obs["state"])
+            obs, done, info = env.step(expert.executed, render=False)
+        return np.array(acts), np.array(execs), np.array(states), info["success"]
+
+    acts, execs, states, ok = run(0.0)
+    assert ok and np.array_equal(acts, execs)   # no disturbance: the robot executes what the expert commands
+    d_acts, d_execs, d_states, d_ok = run(0.02)
+    assert d_ok   # the closed-loop expert recovers and completes the task
+    off = np.linalg.norm(d_execs[:, :3] - d_acts[:, :3], axis=1)
+    assert 0.002 < np.median(off[off > 0]) and off.max() > 0.02   # pushed by cm, now and then
+    np.testing.assert_array_equal(d_execs[:, 3], d_acts[:, 3])   # the gripper command is never disturbed
+    # the first steps (before any kick) are the undisturbed run's: the kicks have their own random stream
+    first = int(np.argmax(off > 0))
+    np.testing.assert_array_equal(d_acts[:first + 1], acts[:first + 1])
+    with pytest.raises(ValueError, match="disturb must be >= 0"):
+        make_expert(env, record.NOISE, 4, -0.01)
+
+
+def test_a_disturbed_recording_logs_the_experts_commands_and_the_robots_states(tmp_path, capsys):
+    demos = tmp_path / "demos"
+    assert cli.main(["record", "--out", str(demos), "--kind", "mcap", "--tasks", "press_button", "--episodes", "1",
+                     "--seed", "6", "--disturb", "0.02"]) == 0
+    assert json.loads(capsys.readouterr().out)["written"] == 1
+    mcap = demos / "press_button_00006.mcap"
+    assert McapLog(mcap).metadata()["episode.disturb"] == "0.02"
+    demo = record.rollout(make_env("press_button", CART, 6), record.NOISE, record.TAIL, lambda k, a: None, 0.02)
+    plain = record.rollout(make_env("press_button", CART, 6), record.NOISE, record.TAIL, lambda k, a: None)
+    assert not np.allclose(demo.states[:len(plain.states)][:, :3], plain.states[:len(demo.states)][:, :3], atol=1e-3)
+    out = tmp_path / "ds"
+    assert main(["convert", "mcap", str(demos), "--config", str(demos / "topic_map.yaml"), "-o", str(out)]) == 0
+    samples = samples_of(out)
+    np.testing.assert_allclose([s["state"] for s in samples], demo.states, atol=1e-6)
+    np.testing.assert_allclose([s["action"][0] for s in samples], demo.actions, atol=1e-6)
+    for argv, says in ((["--kind", "video", "--disturb", "0.02"], "only with --kind mcap"),
+                       (["--kind", "mcap", "--disturb", "-1"], "--disturb must be >= 0")):
+        with pytest.raises(SystemExit):
+            cli.main(["record", "--out", str(tmp_path / "x"), *argv])
+        assert says in capsys.readouterr().err
+
+
 # ------------------------------------------------------------------------- recordings, converted
 
 def test_recorded_mcaps_convert_and_give_back_what_the_env_saw(tmp_path, capsys):

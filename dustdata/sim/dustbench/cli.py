@@ -40,11 +40,11 @@ def target(out: Path, kind: str, task: str, seed: int) -> Path:
 
 def record_one(job: tuple) -> dict:
     """One demonstration (runs in a worker); the file is removed again if the expert failed."""
-    out, kind, task, embodiment, seed, noise, image_size = job
+    out, kind, task, embodiment, seed, noise, image_size, disturb = job
     path = target(Path(out), kind, task, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     if kind == "mcap":
-        demo = record.record_demo_mcap(path, task, embodiment, seed, noise, image_size)
+        demo = record.record_demo_mcap(path, task, embodiment, seed, noise, image_size, disturb=disturb)
     elif kind == "video":
         demo = record.record_video(path, task, embodiment, seed, noise, image_size)
     else:
@@ -90,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--episodes", type=int, default=10, help="per task (default %(default)s)")
     r.add_argument("--seed", type=int, default=0, help="first seed (default %(default)s)")
     r.add_argument("--noise", type=float, default=record.NOISE, help="expert action noise, m (default %(default)s)")
+    r.add_argument("--disturb", type=float, default=0.0, metavar="M",
+                   help="mcap: push the robot off the expert's path by kicks of std M metres while the logs keep "
+                   "the expert's commands (DART-style recoveries; default 0: none)")
     r.add_argument("--image-size", type=int, default=96, help="camera images are N x N (default %(default)s)")
     r.add_argument("--workers", type=int, default=1)
     v = sub.add_parser("privileged", help="the dataset again, with each sample's ground-truth scene tokens",
@@ -113,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
                            "text" if args.binding_text else "words" if args.binding_words else args.binding)
     if args.episodes < 1 or args.workers < 1:
         p.error("--episodes and --workers must be >= 1")
+    if args.disturb < 0 or (args.disturb > 0 and args.kind != "mcap"):
+        p.error(f"--disturb must be >= 0, and only with --kind mcap (a log with commands), got {args.disturb}")
     if args.image_size < 16 or args.image_size % 2:
         p.error(f"--image-size must be even and >= 16 (video encoders want even sizes), got {args.image_size}")
     config = CONFIGS / f"{args.embodiment}.yaml"
@@ -120,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.kind == "mcap" and topic_map.is_file() and topic_map.read_text() != config.read_text():
         p.error(f"{topic_map}: {args.out} holds recordings of another embodiment; use another --out")
     args.out.mkdir(parents=True, exist_ok=True)
-    jobs = [(str(args.out), args.kind, task, args.embodiment, args.seed + i, args.noise, args.image_size)
+    jobs = [(str(args.out), args.kind, task, args.embodiment, args.seed + i, args.noise, args.image_size, args.disturb)
             for task in args.tasks for i in range(args.episodes)]
     if args.workers == 1:
         results = [record_one(j) for j in jobs]

@@ -9,6 +9,15 @@ speed drawn per episode; the action is the carrot plus Gaussian noise of std `no
 axis, turned into the embodiment's action (the arm's through its closed-form IK). Plans check
 their own progress and retry a grasp, a hook or a push that went wrong. When a plan is done the
 expert holds its last command.
+
+With `disturb` > 0 (DART, Laskey et al. 2017: demonstrations that show recoveries) the robot executes
+`expert.executed` instead of the action `act` returns: the TCP target pushed off by a disturbance
+that, each control step with probability DISTURB_P, receives a kick of std `disturb` metres in x and
+y (half that in z) and otherwise decays by DISTURB_DECAY. The TCP then wanders up to a few cm off the
+expert's path, and the action recorded is still the expert's own, toward where the task is, from a
+state it did not choose: what a policy that drifted must do. The expert, closed-loop, plans from
+wherever the TCP is. The disturbances draw from their own stream: the plan's noise is the same with
+or without them.
 """
 from __future__ import annotations
 
@@ -23,14 +32,21 @@ from dustdata.sim.dustbench.tasks import free_qpos, joint_q, yaw_of
 
 SAFE_Z = 0.15       # TCP height for moves over the table
 YAW_STEP = 0.3      # rad per control step the hand may turn
+DISTURB_P = 0.15    # chance per control step of a new kick to the executed target (disturb > 0)
+DISTURB_DECAY = 0.7 # what is left of the disturbance one control step later
 
 
 class Expert:
-    def __init__(self, env, noise: float = 0.003, seed: int = 0):
+    def __init__(self, env, noise: float = 0.003, seed: int = 0, disturb: float = 0.0):
         if noise < 0:
             raise ValueError(f"noise must be >= 0, got {noise}")
-        self.env, self.noise = env, noise
+        if disturb < 0:
+            raise ValueError(f"disturb must be >= 0, got {disturb}")
+        self.env, self.noise, self.disturb = env, noise, disturb
         self.rng = np.random.default_rng([seed, zlib.crc32(env.task.encode()), 1])
+        self._kicks = np.random.default_rng([seed, zlib.crc32(env.task.encode()), 2])
+        self.offset = np.zeros(3)  # the disturbance of the executed TCP target, m
+        self.executed = None       # the action the robot should execute: act's, pushed by the disturbance
         self.speed = self.rng.uniform(0.2, 0.3) / RATE_HZ     # m per control step
         self.cmd = None            # the carrot starts where the TCP is at the first act (after reset)
         self.yaw, self.yaw_cmd, self.close = 0.0, 0.0, False
@@ -41,7 +57,14 @@ class Expert:
             self.cmd = self.tcp()
         next(self._plan, None)
         noisy = self.cmd + self.rng.normal(0.0, self.noise, 3)
-        return self.env.robot.action(noisy, self.yaw_cmd, self.close)
+        action = self.env.robot.action(noisy, self.yaw_cmd, self.close)
+        self.executed = action
+        if self.disturb > 0:
+            self.offset *= DISTURB_DECAY
+            if self._kicks.random() < DISTURB_P:
+                self.offset += self._kicks.normal(0.0, self.disturb, 3) * [1.0, 1.0, 0.5]
+            self.executed = self.env.robot.action(noisy + self.offset, self.yaw_cmd, self.close)
+        return action
 
     # ------------------------------------------------------------------------------- primitives
 
@@ -214,5 +237,5 @@ PLANS = {"pick_place_bowl": pick_place_bowl, "stack_cube": stack_cube, "open_dra
          "close_drawer": close_drawer, "push_zone": push_zone, "press_button": press_button}
 
 
-def make_expert(env, noise: float = 0.003, seed: int = 0) -> Expert:
-    return Expert(env, noise, seed)
+def make_expert(env, noise: float = 0.003, seed: int = 0, disturb: float = 0.0) -> Expert:
+    return Expert(env, noise, seed, disturb)
