@@ -181,17 +181,16 @@ def test_disturbances_push_the_robot_off_the_path_and_leave_the_experts_commands
     def run(disturb):
         obs = env.reset(render=False)
         expert = make_expert(env, record.NOISE, 4, disturb)
-        acts, execs, states, done, info = [], [], [], False, {}
+        acts, execs, done, info = [], [], False, {}
         while not done:
             acts.append(expert.act(obs))
             execs.append(expert.executed)
-            states.append(obs["state"])
             obs, done, info = env.step(expert.executed, render=False)
-        return np.array(acts), np.array(execs), np.array(states), info["success"]
+        return np.array(acts), np.array(execs), info["success"]
 
-    acts, execs, states, ok = run(0.0)
+    acts, execs, ok = run(0.0)
     assert ok and np.array_equal(acts, execs)   # no disturbance: the robot executes what the expert commands
-    d_acts, d_execs, d_states, d_ok = run(0.02)
+    d_acts, d_execs, d_ok = run(0.02)
     assert d_ok   # the closed-loop expert recovers and completes the task
     off = np.linalg.norm(d_execs[:, :3] - d_acts[:, :3], axis=1)
     assert 0.002 < np.median(off[off > 0]) and off.max() > 0.02   # pushed by cm, now and then
