@@ -6,6 +6,10 @@
    DustBench-shaped inputs (k = 8, 16 future tokens, 64 condition tokens). Goal: DUST <= 1.3x.
 2. 4-step action inference latency, batch 1, `small` and `paper` presets, eager and torch.compile
    (inductor on CPU). Goals: DUST <= 1.3x groot_dit; compile >= 1.3x faster than eager.
+3. What the training step's two CPU fixes buy (`dust`, `small`, batch 32, one embodiment and three mixed):
+   the per-embodiment layers as GR00T's per-sample weight gather against one matmul per embodiment present
+   (dust_model/blocks.py), and AdamW's per-parameter loop against its fused kernel (pipelines/train.py);
+   the old and new step alternate, and the ratio old / new is reported.
 Runs alternate between the two models so that drifts of the machine hit both; medians are reported.
 Prints one JSON object.
 """
@@ -66,6 +70,53 @@ def train_steps(names, cfg, reps: int) -> dict:
     return {n: statistics.median(t) for n, t in times.items()} | {"params": {n: parameter_count(models[n][0]) for n in names}}
 
 
+def gathered(self, x: torch.Tensor, cat: torch.Tensor) -> torch.Tensor:
+    """CategorySpecificLinear as GR00T writes it (and this repo did before): a [B, d_in, d_out] weight per sample."""
+    squeeze = x.dim() == 2
+    x = x[:, None] if squeeze else x
+    out = torch.bmm(x, self.weight[cat]) + self.bias[cat][:, None]
+    return out[:, 0] if squeeze else out
+
+
+def step_fixes(cfg, reps: int) -> dict:
+    from dust_model.blocks import CategorySpecificLinear
+
+    grouped = CategorySpecificLinear.forward
+    out = {}
+    for label, cats in (("one_embodiment", torch.full((32,), 5)), ("three_embodiments", torch.arange(32) % 3 + 4)):
+        batch = dict(batch_for(cfg, 32, COND_TOKENS["small"]), embodiment=cats)
+        arms = {}
+        for arm, fused in (("old", False), ("new", True)):
+            torch.manual_seed(0)
+            m = build("dust", cfg)
+            arms[arm] = (m, torch.optim.AdamW(m.parameters(), lr=1e-4, fused=fused), gathered if arm == "old" else grouped)
+
+        def one(arm):
+            m, opt, forward = arms[arm]
+            CategorySpecificLinear.forward = forward
+            try:
+                t = time.perf_counter()
+                total, _ = m.loss(batch, torch.Generator().manual_seed(0))
+                total.backward()
+                opt.step()
+                opt.zero_grad(set_to_none=True)
+                return time.perf_counter() - t, float(total.detach())
+            finally:
+                CategorySpecificLinear.forward = grouped
+
+        for arm in arms:   # warm-up
+            one(arm), one(arm)
+        times, losses = {a: [] for a in arms}, {a: [] for a in arms}
+        for _ in range(reps):
+            for arm in arms:
+                dt, loss = one(arm)
+                times[arm].append(dt), losses[arm].append(loss)
+        old, new = statistics.median(times["old"]), statistics.median(times["new"])
+        out[label] = {"old_s": old, "new_s": new, "ratio_old_over_new": old / new,
+                      "max_loss_difference": max(abs(a - b) for a, b in zip(losses["old"], losses["new"]))}
+    return out
+
+
 def latency(names, cfg, n_cond: int, reps: int, compiled: bool) -> dict:
     out = {}
     models = {}
@@ -113,6 +164,7 @@ def main() -> None:
     result["train_step_small_b32"] = {"dust_s": tr["dust"], "groot_dit_s": tr["groot_dit"],
                                       "ratio_dust_over_groot": tr["dust"] / tr["groot_dit"], "goal": "<= 1.3",
                                       "params": tr["params"]}
+    result["train_step_fixes_small_b32"] = step_fixes(small, reps)
     result["latency_4step_b1"] = {}
     for name, cfg in [("small", small)] + ([] if args.skip_paper else [("paper", preset("paper"))]):
         modes = ["eager"] + ([] if args.no_compile else ["compile"])

@@ -64,9 +64,18 @@ class CategorySpecificLinear(nn.Module):
         self.bias = nn.Parameter(torch.zeros(categories, d_out))
 
     def forward(self, x: torch.Tensor, cat: torch.Tensor) -> torch.Tensor:
+        """x [B, d_in] or [B, T, d_in], cat [B] -> [B, d_out] or [B, T, d_out].
+
+        One matmul per embodiment present in the batch (most batches hold one to three), not a [B, d_in, d_out]
+        gather of the weights per sample: the gather's backward, an index_put that accumulates into the weight, was
+        ~10% of a CPU training step (bench/bench_model.py times both). The same values, up to float rounding."""
         squeeze = x.dim() == 2
         x = x[:, None] if squeeze else x
-        out = torch.bmm(x, self.weight[cat]) + self.bias[cat][:, None]
+        present = torch.unique(cat).tolist()
+        out = None
+        for c in present:
+            y = torch.matmul(x, self.weight[c]) + self.bias[c]
+            out = y if out is None else torch.where((cat == c)[:, None, None], y, out)
         return out[:, 0] if squeeze else out
 
 

@@ -166,8 +166,10 @@ class Trainer:
         self.trained_ids = list(self.embodiment_ids)
         self.step, self.start_batch = 0, 0
         self.generator = torch.Generator(self.device).manual_seed(cfg.seed * 1000 + self.rank)
+        # fused: one kernel over all parameters instead of a Python loop over them (~30 ms of a ~330 ms CPU step
+        # for `small`; bench/bench_model.py times both); the same update rule
         self.opt = torch.optim.AdamW(param_groups(self.model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas),
-                                     eps=cfg.eps)
+                                     eps=cfg.eps, fused=self.device.type in ("cpu", "cuda"))
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, cosine_with_warmup(cfg.steps, cfg.warmup))
         self.ema = {} if cfg.ema > 0 else None   # the weight average: resumed, or taken below from the start weights
         found = checkpoint.checkpoints(self.out)

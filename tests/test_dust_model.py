@@ -356,3 +356,29 @@ def test_actions_follow_the_future_and_degrade_with_its_noise():
     variance = float(test["action"].var())
     assert mse[0] < 0.5 * variance, (mse, variance)
     assert mse[0] < mse[1] < mse[2], mse
+
+
+def test_category_linear_matches_the_per_sample_gather_with_mixed_embodiments():
+    """The grouped forward (one matmul per embodiment present) gives GR00T's per-sample gather's values and
+    gradients, for 2-D and 3-D inputs, with one embodiment or several in the batch."""
+    from dust_model.blocks import CategorySpecificLinear
+
+    torch.manual_seed(0)
+    layer = CategorySpecificLinear(5, 7, 3)
+    with torch.no_grad():
+        layer.bias.normal_()
+    for shape, cat in (((6, 4, 7), torch.tensor([3, 0, 3, 4, 0, 3])), ((6, 7), torch.tensor([1, 1, 1, 1, 1, 1])),
+                       ((6, 7), torch.tensor([4, 2, 0, 2, 4, 1]))):
+        x = torch.randn(*shape, requires_grad=True)
+        got = layer(x, cat)
+        xs = x[:, None] if x.dim() == 2 else x
+        want = torch.bmm(xs, layer.weight[cat]) + layer.bias[cat][:, None]
+        want = want[:, 0] if x.dim() == 2 else want
+        assert got.shape == want.shape
+        torch.testing.assert_close(got, want)
+        g = torch.randn_like(got)
+        gx, gw, gb = torch.autograd.grad(got, (x, layer.weight, layer.bias), g)
+        wx, ww, wb = torch.autograd.grad(want, (x, layer.weight, layer.bias), g)
+        torch.testing.assert_close(gx, wx), torch.testing.assert_close(gw, ww), torch.testing.assert_close(gb, wb)
+        absent = [c for c in range(5) if c not in cat.tolist()]
+        assert float(gw[absent].abs().sum()) == 0.0   # an embodiment not in the batch gets no gradient
