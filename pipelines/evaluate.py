@@ -567,8 +567,16 @@ def _ints(text: str) -> list[int]:
 
 
 def _seeds(text: str) -> list[int]:
+    """--seeds: a count N (seed sets 0..N-1) or, with a comma, the seed sets themselves ("1," is set 1 alone)."""
     values = _ints(text)
-    return list(range(values[0])) if "," not in text and values else values
+    if not values or any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected N (seed sets 0..N-1) or a comma list of seed sets >= 0, got {text!r}")
+    if "," in text:
+        return values
+    if values[0] < 1:   # a count of 0 would run nothing
+        raise argparse.ArgumentTypeError(f"{text!r}: N counts seed sets and must be >= 1; seed set 0 alone is "
+                                         "--seeds 1 (or the list --seeds 0,)")
+    return list(range(values[0]))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -583,7 +591,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", default="all", help="comma-separated tasks, or all (default)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per task per seed set (default %(default)s)")
     p.add_argument("--seeds", type=_seeds, default=[0], metavar="S",
-                   help="N: seed sets 0..N-1, or a comma list of seed sets (default: 0)")
+                   help="N: the first N seed sets, 0..N-1 (`--seeds 2` is sets 0 and 1); with a comma, the seed sets "
+                        "themselves (`--seeds 1,` is set 1 alone; `--seeds 3,4`) (default: set 0)")
     p.add_argument("--n-a", type=int, default=4, help="N_A, action denoising steps (default %(default)s)")
     p.add_argument("--q", type=_ints, default=[1], metavar="Q[,Q...]",
                    help="vision steps per action step, N_o = q N_A; each value is a row (default 1). "

@@ -250,3 +250,19 @@ def test_episode_noise_starts_every_plan_from_the_same_noise(noise, tmp_path):
     same = [np.array_equal(plans[0], c) for c in plans[1:]]
     assert all(same) if noise == "episode" else not any(same)
     assert ("one noise per episode" in (tmp_path / "results.md").read_text()) == (noise == "episode")
+
+
+def test_seeds_counts_sets_or_lists_them_and_refuses_a_count_of_zero(capsys):
+    from pipelines.evaluate import build_parser
+
+    parse = lambda *a: build_parser().parse_args(["expert", *a]).seeds  # noqa: E731
+    assert parse() == [0]
+    assert parse("--seeds", "1") == [0]
+    assert parse("--seeds", "3") == [0, 1, 2]
+    assert parse("--seeds", "1,") == [1]
+    assert parse("--seeds", "3,4") == [3, 4]
+    for bad in ("0", "-1", "x", "2,-1"):
+        with pytest.raises(SystemExit):
+            parse("--seeds", bad)
+        err = capsys.readouterr().err
+        assert "--seeds" in err and ("seed sets" in err or "integers" in err)
