@@ -19,6 +19,10 @@ an estimate of the choice with a narrower interval than a closed-loop success ra
 
     python bench/which_object.py expert --first 8 --episodes 30
 
+For the picks it also reports how far each episode got (`funnel`): the fingers' first close (and how far, in xy,
+from the named cube), the named cube held (lifted above 6 cm within 3 cm of the gripper, the expert's own test),
+carried over its goal (held within 3 cm of the named bowl's or bottom cube's xy), and success.
+
 bench/diagnose.py's stage `which` runs it on the budget runs and writes the table of DIAGNOSIS.md section 9.
 """
 from __future__ import annotations
@@ -55,12 +59,34 @@ def candidates(env) -> tuple[np.ndarray, int]:
     return xy, [role for role, _ in objs].index("target")
 
 
+def pick_roles(env) -> tuple[np.ndarray, np.ndarray]:
+    """A pick's named cube (xyz) and its goal (xy: the named bowl, or the cube to stack on) now."""
+    from dustdata.sim.dustbench.privileged import _objects
+
+    objs = {role: xyz for _, role, xyz, _, _ in _objects(env) if role in ("target", "goal")}
+    return objs["target"], objs["goal"][:2]
+
+
+def funnel_step(env, f: dict) -> None:
+    """Update a pick's funnel `f` after a control step: where the fingers first closed (xy cm from the named
+    cube), whether the named cube was held (lifted above 6 cm within 3 cm of the TCP, the expert's own test)
+    and whether it was carried over its goal (held, within 3 cm of the goal's xy)."""
+    cube, goal = pick_roles(env)
+    tcp = env.robot.tcp(env.data)
+    if f["first_close_cm"] is None and env.robot.closure(env.data) > 0.5:
+        f["first_close_cm"] = round(float(np.linalg.norm(cube[:2] - tcp[:2])) * 100, 2)
+    held = cube[2] > 0.06 and np.linalg.norm(cube[:2] - tcp[:2]) < 0.03
+    f["held"] = f["held"] or bool(held)
+    f["over_goal"] = f["over_goal"] or bool(held and np.linalg.norm(cube[:2] - goal) < 0.03)
+
+
 def episode(rollouts, task: str, seed: int, setting, expert_steps: int = 0) -> dict:
     env, obs = rollouts.start(task, seed, render=True)
     xy0, target = candidates(env)
     best = np.full(len(xy0), np.inf)
     done, info, steps, grasped = False, {"success": False}, 0, False
     picks = task in PICKS
+    funnel = {"first_close_cm": None, "held": False, "over_goal": False}
     expert = None
     if expert_steps:   # the scripted expert drives the first steps (it has chosen the named object), then the policy
         from pipelines.evaluate import ExpertPolicy
@@ -80,10 +106,13 @@ def episode(rollouts, task: str, seed: int, setting, expert_steps: int = 0) -> d
                 tcp = env.robot.tcp(env.data)
                 best = np.minimum(best, np.linalg.norm(candidates(env)[0] - tcp[:2], axis=1))
                 grasped = picks and env.robot.closure(env.data) > 0.5
+            if picks:
+                funnel_step(env, funnel)
             if done:
                 break
     return {"seed": seed, "success": bool(info["success"]), "target": target, "closest": int(np.argmin(best)),
-            "closest_cm": round(float(best.min()) * 100, 2), "dist_cm": (best * 100).round(2).tolist(), "steps": steps}
+            "closest_cm": round(float(best.min()) * 100, 2), "dist_cm": (best * 100).round(2).tolist(), "steps": steps,
+            **({"funnel": funnel} if picks else {})}
 
 
 def heading(rollouts, task: str, seed: int, setting, steps: int) -> dict:
@@ -143,8 +172,16 @@ def which(policy_spec, weights: str = "auto", tasks=tuple(CANDIDATES), episodes:
             r["went"] = "none" if r["closest_cm"] > reach_cm else "target" if r["closest"] == r["target"] else "other"
             count[r["went"]] += 1
         report["tasks"][task] = {**count, "successes": sum(r["success"] for r in rows), "episodes": rows}
+        if task in PICKS:   # how far the picks get: reached the named cube, held it, carried it over its goal
+            closes = sorted(r["funnel"]["first_close_cm"] for r in rows if r["funnel"]["first_close_cm"] is not None)
+            report["tasks"][task]["funnel"] = {
+                "reached": count["target"], "closed": len(closes),
+                "first_close_cm_median": closes[len(closes) // 2] if closes else None,
+                "held": sum(r["funnel"]["held"] for r in rows), "over_goal": sum(r["funnel"]["over_goal"] for r in rows),
+                "successes": report["tasks"][task]["successes"]}
         if log:
-            log(f"{task} {count} successes {report['tasks'][task]['successes']}")
+            log(f"{task} {count} successes {report['tasks'][task]['successes']}"
+                + (f" funnel {report['tasks'][task]['funnel']}" if task in PICKS else ""))
     return report
 
 
