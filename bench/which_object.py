@@ -19,8 +19,8 @@ an estimate of the choice with a narrower interval than a closed-loop success ra
 
     python bench/which_object.py expert --first 8 --episodes 30
 
-For the picks it also reports how far each episode got (`funnel`): the fingers' first close (and how far, in xy,
-from the named cube), the named cube held (lifted above 6 cm within 3 cm of the gripper, the expert's own test),
+For the picks it also reports how far each episode got (`funnel`): the fingers' first close (how far, in xy,
+from the named cube, and the gripper's height then), the named cube held (lifted above 6 cm within 3 cm of the gripper, the expert's own test),
 carried over its goal (held within 3 cm of the named bowl's or bottom cube's xy), and success.
 
 bench/diagnose.py's stage `which` runs it on the budget runs and writes the table of DIAGNOSIS.md section 9.
@@ -75,6 +75,7 @@ def funnel_step(env, f: dict) -> None:
     tcp = env.robot.tcp(env.data)
     if f["first_close_cm"] is None and env.robot.closure(env.data) > 0.5:
         f["first_close_cm"] = round(float(np.linalg.norm(cube[:2] - tcp[:2])) * 100, 2)
+        f["first_close_z_cm"] = round(float(tcp[2]) * 100, 2)   # the TCP's height (the expert grasps at ~2 cm)
     held = cube[2] > 0.06 and np.linalg.norm(cube[:2] - tcp[:2]) < 0.03
     f["held"] = f["held"] or bool(held)
     f["over_goal"] = f["over_goal"] or bool(held and np.linalg.norm(cube[:2] - goal) < 0.03)
@@ -86,7 +87,7 @@ def episode(rollouts, task: str, seed: int, setting, expert_steps: int = 0) -> d
     best = np.full(len(xy0), np.inf)
     done, info, steps, grasped = False, {"success": False}, 0, False
     picks = task in PICKS
-    funnel = {"first_close_cm": None, "held": False, "over_goal": False}
+    funnel = {"first_close_cm": None, "first_close_z_cm": None, "held": False, "over_goal": False}
     expert = None
     if expert_steps:   # the scripted expert drives the first steps (it has chosen the named object), then the policy
         from pipelines.evaluate import ExpertPolicy
@@ -174,9 +175,11 @@ def which(policy_spec, weights: str = "auto", tasks=tuple(CANDIDATES), episodes:
         report["tasks"][task] = {**count, "successes": sum(r["success"] for r in rows), "episodes": rows}
         if task in PICKS:   # how far the picks get: reached the named cube, held it, carried it over its goal
             closes = sorted(r["funnel"]["first_close_cm"] for r in rows if r["funnel"]["first_close_cm"] is not None)
+            heights = sorted(r["funnel"]["first_close_z_cm"] for r in rows if r["funnel"]["first_close_z_cm"] is not None)
             report["tasks"][task]["funnel"] = {
                 "reached": count["target"], "closed": len(closes),
                 "first_close_cm_median": closes[len(closes) // 2] if closes else None,
+                "first_close_z_cm_median": heights[len(heights) // 2] if heights else None,
                 "held": sum(r["funnel"]["held"] for r in rows), "over_goal": sum(r["funnel"]["over_goal"] for r in rows),
                 "successes": report["tasks"][task]["successes"]}
         if log:

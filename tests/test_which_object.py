@@ -17,6 +17,7 @@ def test_the_expert_reaches_holds_and_carries_the_named_cube_and_presses_the_nam
         f = t["funnel"]
         assert (f["reached"], f["closed"], f["held"], f["over_goal"], f["successes"]) == (1, 1, 1, 1, 1)
         assert 0 <= f["first_close_cm_median"] < 1.5   # the expert closes over the cube's centre
+        assert 1.0 < f["first_close_z_cm_median"] < 3.5   # at the cube's half height (2 cm), give or take the fingers
         ep = t["episodes"][0]["funnel"]
         assert ep["held"] and ep["over_goal"] and ep["first_close_cm"] == f["first_close_cm_median"]
     press = report["tasks"]["press_button"]
