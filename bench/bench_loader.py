@@ -7,6 +7,9 @@ into torch tensors), for vision_grid 8 and 4. The floor iterates the same shards
 `.emb.npy`, state, action, action mask, meta.json, instruction), with no pairing, normalization or
 collation. Both run in this process (num_workers=0) with one torch thread, as in a DataLoader worker;
 the loader with 2 workers is reported beside. Goal: ours / floor >= 0.8 samples/s.
+`grid4_stream` is grid 4 with the shards given as `pipe:cat` URLs, which the loader reads through webdataset's
+tar stream (Python's tarfile parsing every header), as it read local shards too before note 80; the ratio
+`scanner_over_stream` is what reading local shards with dustdata's ustar scanner buys.
 
     .venv/bin/python bench/bench_loader.py [--episodes N] [--frames T] [--reps R]
 """
@@ -86,10 +89,13 @@ def main() -> None:
         samples = Dataset(root).manifest["totals"]["samples"]
         batches = samples // BATCH
         specs = {g: MixtureSpec.from_config([{"path": str(root)}], vision_grid=g, max_text_tokens=16) for g in (8, 4)}
+        piped = [f"pipe:cat {root / s['path']}" for s in Dataset(root).manifest["shards"]]
+        stream = MixtureSpec.from_config([{"path": str(root), "shards": piped}], vision_grid=4, max_text_tokens=16)
         runs = {"floor": lambda: floor(root)}
         for g, spec in specs.items():
             runs[f"grid{g}"] = lambda spec=spec: ours(spec, batches, 0)
             runs[f"grid{g}_2workers"] = lambda spec=spec: ours(spec, batches, 2)
+        runs["grid4_stream"] = lambda: ours(stream, batches, 0)
         times = {name: [] for name in runs}
         for i in range(args.reps + 1):  # alternate, so a slow spell of the machine hits all alike
             for name, fn in runs.items():
@@ -106,6 +112,8 @@ def main() -> None:
                 "ratio": ratio, "goal": GOAL, "pass": ratio >= GOAL,
                 "samples_per_s_2_workers": rate[f"grid{g}_2workers"],
                 "batch": {"cond": [BATCH, info["N_c"], info["D_c"]], "future": [BATCH, info["N_v"], info["D_v"]]}}
+        results["vision_grid_4"]["stream_samples_per_s"] = rate["grid4_stream"]
+        results["vision_grid_4"]["scanner_over_stream"] = rate["grid4"] / rate["grid4_stream"]
         manifest = Dataset(root).manifest
     print(json.dumps({
         "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),

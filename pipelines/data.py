@@ -65,6 +65,7 @@ from dustdata.embodiment import Embodiment
 from dustdata.samples import decode_jpeg, decode_npy
 from dustdata.shards.manifest import DatasetError
 from dustdata.shards.reader import Dataset, ErrorPolicy
+from dustdata.shards.tarscan import scan
 from pipelines.condition import EMBEDDED_GRID, ConditionLayout, build_condition, frame_pixels, pool_grid, \
     scene_condition, vlm_condition
 from pipelines.normalize import Normalizer, combine
@@ -544,6 +545,22 @@ def _fit(tokens: np.ndarray, mask: np.ndarray, m: int) -> tuple[np.ndarray, np.n
     return out, out_mask
 
 
+def _scan_raws(path: str, wanted: set[str]) -> list[dict]:
+    """A local shard's samples as webdataset's tar stream groups them ({"__key__": key, suffix: bytes}, the
+    members named in `wanted` only), read with dustdata's ustar scanner: webdataset's stream parses every header
+    with Python's tarfile, which was ~70% of a loader worker's time per sample (bench/diagnosis_notes.md note 80);
+    the scanner reads the fixed header fields directly and seeks past the members it is not asked for."""
+    raws: list[dict] = []
+    try:
+        for key, suffix, data in scan(path, lambda key, suffix: suffix in wanted):
+            if not raws or raws[-1]["__key__"] != key:
+                raws.append({"__key__": key})
+            raws[-1][suffix] = data
+    except DatasetError as exc:
+        raise _Corrupt(str(exc)) from None
+    return raws
+
+
 class _Reader:
     """Per process: reads shards into parts, with what it keeps between shards (tables, towers)."""
 
@@ -581,14 +598,18 @@ class _Reader:
             wanted.add(COND_MEMBER)
         elif spec.condition == "vlm_live":
             wanted |= {f"{c}.jpg" for c in spec.layout.cameras}
-        if d.root not in self._datasets:
-            self._datasets[d.root] = Dataset(d.root)
-        policy = ErrorPolicy("warn")
-        raws = [{m: v for m, v in raw.items() if m in wanted or m == "__key__"}
-                for raw in self._datasets[d.root].pipeline(decode=False, shards=[d.urls[i]], split_by_node=False,
-                                                           split_by_worker=False, on_error=policy)]
-        if policy.count:
-            raise _Corrupt(policy.errors[0])
+        url = d.urls[i]
+        if "://" not in url and not url.startswith("pipe:") and os.path.isfile(url):
+            raws = _scan_raws(url, wanted)
+        else:   # a URL or a pipe: webdataset's own tar stream
+            if d.root not in self._datasets:
+                self._datasets[d.root] = Dataset(d.root)
+            policy = ErrorPolicy("warn")
+            raws = [{m: v for m, v in raw.items() if m in wanted or m == "__key__"}
+                    for raw in self._datasets[d.root].pipeline(decode=False, shards=[url], split_by_node=False,
+                                                               split_by_worker=False, on_error=policy)]
+            if policy.count:
+                raise _Corrupt(policy.errors[0])
         if len(raws) != d.samples[i]:
             raise _Corrupt(f"{len(raws)} samples, the manifest says {d.samples[i]}")
         metas = [_member(r, "meta.json", json.loads) for r in raws]

@@ -432,6 +432,26 @@ def test_pipe_urls_give_the_same_batches(data):
         MixtureSpec.from_config([{"path": str(data.franka), "shards": shards[:1]}])
 
 
+def test_local_shards_are_scanned_into_the_samples_webdatasets_stream_gives(data, tmp_path):
+    from dustdata.shards.reader import Dataset
+    from pipelines.data import _Corrupt, _scan_raws
+
+    ds = Dataset(data.franka)
+    wanted = {"meta.json", "state.npy", "action.npy", "side.emb.npy"}
+    for shard in ds.shard_paths:
+        streamed = [{m: v for m, v in raw.items() if m in wanted or m == "__key__"}
+                    for raw in ds.pipeline(decode=False, shards=[str(shard)], split_by_node=False,
+                                           split_by_worker=False)]
+        scanned = _scan_raws(str(shard), wanted)
+        assert len(scanned) == len(streamed) > 0
+        assert scanned == streamed   # the same keys, members and bytes, in the same order
+        assert all(set(r) == wanted | {"__key__"} for r in scanned)
+    cut = tmp_path / "cut.tar"
+    cut.write_bytes(ds.shard_paths[0].read_bytes()[:5000])
+    with pytest.raises(_Corrupt, match="cut.tar"):
+        _scan_raws(str(cut), wanted)
+
+
 @pytest.mark.parametrize("workers", [0, 2])
 def test_a_corrupt_shard_is_skipped_counted_and_logged(data, tmp_path, caplog, workers):
     root = tmp_path / "six"
