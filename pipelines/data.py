@@ -42,9 +42,11 @@ frozen tower in the loader instead. `vlm` reads each sample's precomputed VLM to
 loader on the layout cameras' JPEGs and the instruction instead. Both read the world-model target from
 the target camera's `.emb.npy`. With `pixels` the layout cameras' JPEGs are decoded and resized for the
 model's own frame encoder; the world-model target is still the target camera's `.emb.npy`.
-A shard that fails to read, disagrees with its manifest or holds a cut episode is skipped, counted
-(`loader.dataset.corrupt_shards`) and logged; its block's positions are filled from the block's
-other shards (or, if none reads, the next block's), so every later position stays where it was.
+A local shard is read with dustdata's ustar scanner (dustdata/shards/tarscan.py), a URL or `pipe:` shard
+through webdataset's tar stream; both give the same samples. A shard that fails to read, disagrees with
+its manifest or holds a cut episode is skipped, counted (`loader.dataset.corrupt_shards`) and logged;
+its block's positions are filled from the block's other shards (or, if none reads, the next block's),
+so every later position stays where it was.
 """
 from __future__ import annotations
 
