@@ -71,14 +71,16 @@ def funnel_step(env, f: dict) -> None:
     """Update a pick's funnel `f` after a control step: where the fingers first closed (xy cm from the named
     cube), whether the named cube was held (lifted above 6 cm within 3 cm of the TCP, the expert's own test)
     and whether it was carried over its goal (held, within 3 cm of the goal's xy)."""
+    from dustdata.sim.dustbench.experts import held
+
     cube, goal = pick_roles(env)
     tcp = env.robot.tcp(env.data)
     if f["first_close_cm"] is None and env.robot.closure(env.data) > 0.5:
         f["first_close_cm"] = round(float(np.linalg.norm(cube[:2] - tcp[:2])) * 100, 2)
         f["first_close_z_cm"] = round(float(tcp[2]) * 100, 2)   # the TCP's height (the expert grasps at ~2 cm)
-    held = cube[2] > 0.06 and np.linalg.norm(cube[:2] - tcp[:2]) < 0.03
-    f["held"] = f["held"] or bool(held)
-    f["over_goal"] = f["over_goal"] or bool(held and np.linalg.norm(cube[:2] - goal) < 0.03)
+    holding = held(env, f"cube{env.layout['target']}")
+    f["held"] = f["held"] or holding
+    f["over_goal"] = f["over_goal"] or (holding and bool(np.linalg.norm(cube[:2] - goal) < 0.03))
 
 
 def episode(rollouts, task: str, seed: int, setting, expert_steps: int = 0) -> dict:

@@ -67,7 +67,7 @@ from dustdata.embodiment import Embodiment
 from dustdata.samples import decode_jpeg, decode_npy
 from dustdata.shards.manifest import DatasetError
 from dustdata.shards.reader import Dataset, ErrorPolicy
-from dustdata.shards.tarscan import scan
+from dustdata.shards.rewrite import read_samples
 from pipelines.condition import EMBEDDED_GRID, ConditionLayout, build_condition, frame_pixels, pool_grid, \
     scene_condition, vlm_condition
 from pipelines.normalize import Normalizer, combine
@@ -552,15 +552,11 @@ def _scan_raws(path: str, wanted: set[str]) -> list[dict]:
     members named in `wanted` only), read with dustdata's ustar scanner: webdataset's stream parses every header
     with Python's tarfile, which was ~70% of a loader worker's time per sample (bench/diagnosis_notes.md note 80);
     the scanner reads the fixed header fields directly and seeks past the members it is not asked for."""
-    raws: list[dict] = []
     try:
-        for key, suffix, data in scan(path, lambda key, suffix: suffix in wanted):
-            if not raws or raws[-1]["__key__"] != key:
-                raws.append({"__key__": key})
-            raws[-1][suffix] = data
+        return [{"__key__": key, **members}
+                for key, members in read_samples(Path(path), lambda key, suffix: suffix in wanted)]
     except DatasetError as exc:
         raise _Corrupt(str(exc)) from None
-    return raws
 
 
 class _Reader:

@@ -117,8 +117,7 @@ class Expert:
         return False
 
     def holding(self, body: str) -> bool:
-        pos = free_qpos(self.env, body)[:3]
-        return pos[2] > 0.06 and np.linalg.norm(pos[:2] - self.tcp()[:2]) < 0.03
+        return held(self.env, body)
 
     def place(self, body: str, target_xyz):
         """Carry a held `body` so that its centre lands at target_xyz() (corrected for where it sits in
@@ -131,6 +130,12 @@ class Expert:
         yield from self.go(lambda: tcp_for(0.0), tol=0.006)
         yield from self.grip(False, 3)
         yield from self.go(self.above(self.tcp(), SAFE_Z), tol=0.02)
+
+
+def held(env, body: str) -> bool:
+    """Free body `body` is held: lifted above 6 cm, within 3 cm (xy) of the TCP."""
+    pos = free_qpos(env, body)[:3]
+    return bool(pos[2] > 0.06 and np.linalg.norm(pos[:2] - env.robot.tcp(env.data)[:2]) < 0.03)
 
 
 # -------------------------------------------------------------------------------------- plans
