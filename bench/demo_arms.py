@@ -89,6 +89,15 @@ def picks_up(raw: dict) -> dict:
     return raw
 
 
+def decisions(raw: dict) -> dict:
+    """The starts entry (`starts = 4`) drawing the first 4 steps after every decision point instead (`decisions = 4`:
+    each episode's start and each gripper change), at the same weight: half of every batch."""
+    for e in raw["data"]:
+        if "starts" in e:
+            e["decisions"] = e.pop("starts")
+    return raw
+
+
 def human(raw: dict) -> dict:
     return with_free(raw, "human")
 
@@ -111,6 +120,10 @@ ARMS = {
     "events": ("the condition regression also on the first 4 steps after every change of the gripper command "
                "(`cond_aux_events`: after a grasp, where the cube goes is a second choice)",
                lambda raw: {**raw, "cond_aux_events": True}),
+    "decisions": ("the starts entry draws the first 4 steps after every gripper change too (`decisions = 4` for "
+                  "`starts = 4`, the same weight: after a grasp, where the cube goes is a second choice; the steps after "
+                  "the 800 changes then make 40% of the entry's 8,000 samples, so the episode starts fall from half of "
+                  "every batch to 30%)", decisions),
     "learned": ("the frames read by the keypoint conv encoder trained with the head (`frames = \"learned\"`: a "
                 "4-layer conv stack, stride 4, 16 spatial-softmax keypoints per camera, as robomimic and Diffusion "
                 "Policy read theirs) in place of the raw 6 x 6-pixel patches: where a cube lies in the wrist view is "

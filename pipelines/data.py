@@ -79,7 +79,7 @@ VLM_CONDITIONS = ("vlm", "vlm_live")
 SCENE_MEMBER = "privileged.npy"
 COND_MEMBER = "cond.npy"
 DEFAULT_SHUFFLE = 1000
-ENTRY_KEYS = {"path", "weight", "shards", "subset", "starts", "actions"}
+ENTRY_KEYS = {"path", "weight", "shards", "subset", "starts", "decisions", "actions"}
 # What makes two datasets' embeddings one space: the tower's weights and output, and the text model's.
 VISION_KEYS = ("name", "weights_sha256", "dim", "pooling", "tokens", "input_size")
 
@@ -122,13 +122,24 @@ class _Source:
     weight: float
     starts: int = 0   # > 0: only each episode's first `starts` samples (t < starts) are drawn
     actions: bool = True   # False: its samples' actions leave the batch (masked): the world-model loss only
+    decisions: int = 0     # > 0: only the first `decisions` samples after each decision point are drawn
+    drawn: dict[str, frozenset] | None = None   # with `decisions`: shard URL -> the keys drawn from it
 
     def shard_sizes(self) -> list[tuple[_Dataset, int, int]]:
         """(dataset, shard, samples this source draws from it), from the manifests alone: with `starts`, each
         episode's first `starts` samples (an episode shorter than that gives fewer; a block's positions then wrap
-        over the rows it has, as over a corrupt shard's)."""
+        over the rows it has, as over a corrupt shard's); with `decisions`, the keys read at set-up."""
+        if self.drawn is not None:
+            return [(d, i, len(self.drawn[d.urls[i]])) for d in self.datasets for i in range(len(d.samples))]
         return [(d, i, d.episodes[i] * self.starts if self.starts else n)
                 for d in self.datasets for i, n in enumerate(d.samples)]
+
+    def rows(self, url: str, part: "_Part") -> np.ndarray:
+        """The rows of a shard's part this source draws: all, each episode's first `starts`, or the drawn keys."""
+        if self.drawn is not None:
+            keep = self.drawn[url]
+            return np.array([i for i, k in enumerate(part.keys) if k in keep], np.int64)
+        return np.flatnonzero(part.t < self.starts) if self.starts else np.arange(len(part.keys))
 
 
 @dataclass
@@ -166,6 +177,9 @@ class MixtureSpec:
         `starts = n` draws only each episode's first n samples (t < n): listed beside the same datasets' whole
         entry, it oversamples the steps where a policy makes its choice (which object the instruction names)
         with more samples rather than a louder loss (`start_weight`).
+        `decisions = n` draws the first n samples after every decision point: each episode's start, as `starts`
+        does, and each step where a binary action command (a gripper) changes, where the next choice is made
+        (after a grasp, where to carry the object). It reads the local shards' actions once, at set-up.
         `actions = false` masks the entry's actions out of every batch: its samples train the world model (and
         the condition's reading of their frames) as action-free video does, and no action loss; e.g. a human
         hand's recordings, whose retargeted actions are another embodiment's.
@@ -295,6 +309,8 @@ def _source_key(s: _Source) -> list:
         key.append(s.starts)
     if not s.actions:
         key.append(False)
+    if s.decisions:
+        key.append({"decisions": s.decisions})
     return key
 
 
@@ -311,17 +327,47 @@ def _source(i: int, entry: dict, condition: str) -> _Source:
     if isinstance(starts, bool) or not isinstance(starts, int) or starts < 0:
         raise LoaderError(f"mixture entry {i} ({paths[0]}): starts must be a whole number of control steps >= 0 "
                           f"(0: every sample), got {starts!r}")
+    decisions = entry.get("decisions", 0)
+    if isinstance(decisions, bool) or not isinstance(decisions, int) or decisions < 0:
+        raise LoaderError(f"mixture entry {i} ({paths[0]}): decisions must be a whole number of control steps >= 0 "
+                          f"(0: every sample), got {decisions!r}")
+    if decisions and starts:
+        raise LoaderError(f"mixture entry {i} ({paths[0]}): give starts or decisions, not both (decisions draws each "
+                          f"episode's start too)")
+    if decisions and entry.get("shards") is not None:
+        raise LoaderError(f"mixture entry {i} ({paths[0]}): decisions reads the local shards' actions at set-up; "
+                          f"it does not take 'shards' URLs")
     actions = entry.get("actions", True)
     if not isinstance(actions, bool):
         raise LoaderError(f"mixture entry {i} ({paths[0]}): actions must be true or false, got {actions!r}")
     datasets = [_open(Path(p), entry.get("shards"), condition) for p in paths]
     if entry.get("subset") is not None:
         datasets = [_subset(i, datasets, entry["subset"])]
-    source = _Source(datasets, weight, starts, actions)
+    source = _Source(datasets, weight, starts, actions, decisions,
+                     _decision_keys(i, datasets, decisions) if decisions else None)
+    if decisions and not sum(n for _, _, n in source.shard_sizes()):
+        raise LoaderError(f"mixture entry {i} ({paths[0]}): decisions={decisions} draws the steps after each "
+                          f"decision point, and its shards hold no samples with actions")
     if starts and not sum(n for _, _, n in source.shard_sizes()):
         raise LoaderError(f"mixture entry {i} ({paths[0]}): starts={starts} draws episode starts, and its manifests "
                           f"list no episodes")
     return source
+
+
+def _decision_keys(i: int, datasets: list[_Dataset], n: int) -> dict[str, frozenset]:
+    """Shard URL -> the keys of its samples fewer than n control steps after a decision point (a `decisions` entry)."""
+    from pipelines.keyframes import binary_commands, shard_decision_steps
+
+    out = {}
+    for d in datasets:
+        binary = binary_commands(d.embodiments)
+        for url in d.urls:
+            try:
+                since, _, _ = shard_decision_steps(url, binary)
+            except (DatasetError, KeyError, ValueError) as exc:
+                raise LoaderError(f"mixture entry {i} ({url}): decisions cannot read its actions ({exc})") from None
+            out[url] = frozenset(k for k, s in since.items() if s < n)
+    return out
 
 
 def _subset(i: int, datasets: list[_Dataset], subset) -> _Dataset:
@@ -777,7 +823,7 @@ class _SourceStream:
     def __init__(self, stream: "MixtureStream", reader: _Reader, index: int, slot: int, slots: int, start: int):
         self.stream, self.reader, self.index, self.slot, self.slots = stream, reader, index, slot, slots
         src = stream.spec.sources[index]
-        self.shards, self.starts = src.shard_sizes(), src.starts
+        self.shards = src.shard_sizes()
         total = sum(n for _, _, n in self.shards)
         # A small source's block is this reader's share of a pass, not several passes of the same shards.
         self.target = max(1, min(stream.shuffle, -(-total // slots)))
@@ -808,17 +854,21 @@ class _SourceStream:
 
     def _load(self) -> _Block:
         shards, q, size = self._plan(self.q)
-        parts, tried = [], 0
+        parts, rows, tried = [], [], 0
+        src = self.stream.spec.sources[self.index]
         while True:
-            parts += [p for p in (self.reader.part(d, i) for d, i, _ in shards) if p is not None]
+            for d, i, _ in shards:
+                p = self.reader.part(d, i)
+                if p is not None:   # the rows this source draws from it (all, the starts, or the decisions')
+                    parts.append(p)
+                    rows.append(src.rows(d.urls[i], p))
             tried += len(shards)
-            if parts:
+            if sum(map(len, rows)):
                 break
             if tried >= len(self.shards):
-                raise LoaderError(f"mixture entry {self.index} ({self.shards[0][0].root}): no shard could be read")
+                raise LoaderError(f"mixture entry {self.index} ({self.shards[0][0].root}): no shard could be read "
+                                  f"that holds a sample the entry draws")
             shards, q, _ = self._plan(q)  # a block that reads nothing takes the next block's shards
-        # the rows this source draws from each part: all, or with `starts` each episode's first ones
-        rows = [np.flatnonzero(p.t < self.starts) if self.starts else np.arange(len(p.keys)) for p in parts]
         sizes = np.array([len(r) for r in rows])
         perm = np.random.default_rng([self.stream.seed, 2, self.index, self.slot, self.block]).permutation(size)
         g = perm % sizes.sum()

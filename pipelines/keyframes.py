@@ -117,6 +117,41 @@ def start_weights(paths, steps: int, weight: float) -> tuple[dict[str, float], d
     return weights, summary
 
 
+def binary_commands(embodiments: dict) -> dict[str, list[int]]:
+    """{embodiment name: indices of its binary action commands} (action fields with norm "binary": a gripper's
+    open/close) from a manifest's `embodiments`."""
+    from dustdata.embodiment import Embodiment
+
+    return {name: [i for i, m in enumerate(Embodiment(spec).norm_modes("action")) if m == "binary"]
+            for name, spec in embodiments.items()}
+
+
+def shard_decision_steps(path, binary: dict[str, list[int]]) -> tuple[dict[str, int], int, int]:
+    """({sample key: control steps since its episode's last decision point}, decision points after the starts,
+    episodes) over one shard's samples with actions (see decision_steps; every episode whole in the shard)."""
+    from dustdata.samples import decode_npy
+    from dustdata.shards.rewrite import read_samples
+
+    episodes: dict[str, list[tuple[int, str, np.ndarray]]] = {}
+    want = ("meta.json", "action.npy")
+    for key, m in read_samples(Path(path), lambda _k, suffix: suffix in want):
+        if "action.npy" not in m:
+            continue
+        meta = json.loads(m["meta.json"])
+        command = decode_npy(m["action.npy"])[0, binary.get(meta["embodiment"], [])] > 0.5
+        episodes.setdefault(str(meta["episode"]), []).append((int(meta["t"]), key, command))
+    since: dict[str, int] = {}
+    events = 0
+    for rows in episodes.values():
+        rows.sort(key=lambda r: r[0])
+        last, before = rows[0][0], None
+        for t, key, command in rows:
+            if before is not None and not np.array_equal(command, before):
+                last, events = t, events + 1
+            since[key], before = t - last, command
+    return since, events, len(episodes)
+
+
 def decision_steps(paths) -> tuple[dict[str, int], dict]:
     """{sample key: control steps since its episode's last decision point}, and a summary. The decision points are
     the episode's start and each step where a binary action command (a gripper closing or opening: an action field
@@ -124,36 +159,20 @@ def decision_steps(paths) -> tuple[dict[str, int], dict]:
     a grasp, where to carry the object), as the start is where the first is. With arch.cond_aux_starts = n the
     condition regression then counts the n samples after every decision point, not only the first n of an episode.
     An embodiment without binary commands has its start only; samples without actions are left out."""
-    from dustdata.embodiment import Embodiment
-    from dustdata.samples import decode_npy
     from dustdata.shards.manifest import load_manifest
-    from dustdata.shards.rewrite import read_samples
 
     since: dict[str, int] = {}
     events = episode_count = 0
     for root in map(Path, paths):
         manifest = load_manifest(root)
-        binary = {name: [i for i, m in enumerate(Embodiment(spec).norm_modes("action")) if m == "binary"]
-                  for name, spec in manifest["embodiments"].items()}
-        episodes: dict[str, list[tuple[int, str, np.ndarray]]] = {}
-        want = ("meta.json", "action.npy")
+        binary = binary_commands(manifest["embodiments"])
         for shard in manifest["shards"]:
-            for key, m in read_samples(root / shard["path"], lambda _k, suffix: suffix in want):
-                if "action.npy" not in m:
-                    continue
-                meta = json.loads(m["meta.json"])
-                command = decode_npy(m["action.npy"])[0, binary.get(meta["embodiment"], [])] > 0.5
-                episodes.setdefault(str(meta["episode"]), []).append((int(meta["t"]), key, command))
-        episode_count += len(episodes)
-        for rows in episodes.values():
-            rows.sort(key=lambda r: r[0])
-            last, before = rows[0][0], None
-            for t, key, command in rows:
-                if before is not None and not np.array_equal(command, before):
-                    last, events = t, events + 1
+            got, n_events, n_episodes = shard_decision_steps(root / shard["path"], binary)
+            events, episode_count = events + n_events, episode_count + n_episodes
+            for key, value in got.items():
                 if key in since:
                     raise ValueError(f"cond_aux_events: sample key {key!r} occurs in two datasets of the mixture")
-                since[key], before = t - last, command
+                since[key] = value
     if not since:
         raise ValueError("cond_aux_events: the mixture has no samples with actions")
     summary = {"samples": len(since), "events": events, "episodes": episode_count}

@@ -302,6 +302,41 @@ def test_a_starts_entry_draws_each_episodes_first_steps_with_their_own_pairs(dat
             MixtureSpec.from_config([{"path": str(data.six), "starts": bad}])
 
 
+def test_a_decisions_entry_draws_the_steps_after_each_start_and_gripper_change(data):
+    # the decision points: each episode's start and each step whose gripper command differs from the step before's
+    command = {}
+    for key, m in members(data.franka).items():
+        meta = json.loads(m["meta.json"])
+        command[(meta["episode"], meta["t"])] = (key, decode_npy(m["action.npy"])[0, -1] > 0.5)
+    points = {(ep, t) for (ep, t), (_, c) in command.items() if t == 0 or c != command[(ep, t - 1)][1]}
+    assert len(points) > 3   # the fixture's grippers change at least once
+    want = {key for (ep, t), (key, _) in command.items() if any((ep, t - j) in points for j in range(3))}
+    spec = MixtureSpec.from_config([{"path": str(data.franka), "decisions": 3}], vision_grid=4)
+    assert spec.samples == len(want) < 60
+    keys = [k for b in take(spec, 12, batch_size=8) for k in b["keys"]]
+    assert set(keys) == want and Counter(keys).most_common(1)[0][1] <= -(-96 // len(want)) + 1
+    assert spec.fingerprint not in (MixtureSpec.from_config([{"path": str(data.franka)}], vision_grid=4).fingerprint,
+                                    MixtureSpec.from_config([{"path": str(data.franka), "starts": 3}],
+                                                            vision_grid=4).fingerprint)
+    # each drawn sample is the one the whole stream gives under its key; a resumed stream gives the same batches
+    whole = MixtureSpec.from_config([{"path": str(data.franka)}], vision_grid=4)
+    by_key = {}
+    for b in take(whole, 10, batch_size=10):
+        for i, k in enumerate(b["keys"]):
+            by_key[k] = {n: v[i] for n, v in b.items() if torch.is_tensor(v)}
+    got = take(spec, 6, batch_size=5, seed=2, shuffle=7)
+    assert all(torch.equal(v[i], by_key[k][n]) for b in got for i, k in enumerate(b["keys"])
+               for n, v in b.items() if torch.is_tensor(v))
+    assert same(got[4:], take(spec, 2, batch_size=5, seed=2, shuffle=7, start_batch=4))
+    for bad, match in ((-1, "decisions must be a whole number"), (True, "decisions must be a whole number")):
+        with pytest.raises(LoaderError, match=match):
+            MixtureSpec.from_config([{"path": str(data.franka), "decisions": bad}])
+    with pytest.raises(LoaderError, match="starts or decisions, not both"):
+        MixtureSpec.from_config([{"path": str(data.franka), "decisions": 2, "starts": 2}])
+    with pytest.raises(LoaderError, match="no samples with actions"):
+        MixtureSpec.from_config([{"path": str(data.video), "decisions": 2}])
+
+
 def test_a_subset_entry_draws_only_its_shards_and_oversamples_them_beside_the_whole(data):
     whole = MixtureSpec.from_config([{"path": str(data.six)}], vision_grid=4)
     sub = MixtureSpec.from_config([{"path": str(data.six), "subset": [4, 1]}], vision_grid=4)
