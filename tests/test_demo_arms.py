@@ -98,6 +98,11 @@ def test_the_arms_change_what_they_say(recorded, tmp_path):
         [(1.5, None, None), (1.5, [1, 2, 4], None), (3.0, None, 4)]
     assert {e["path"] for e in picks["data"]} == {str(recorded / "robot")} and shares(picks)["starts"] == 0.5
     assert {**picks, "data": demo["data"]} == demo
+    # the starts entry drawing the steps after every gripper change too, at the same weight
+    dec = arm("decisions")
+    assert [(e["weight"], e.get("starts"), e.get("decisions")) for e in dec["data"]] == [(3.0, None, None),
+                                                                                        (3.0, None, 4)]
+    assert {**dec, "data": demo["data"]} == demo
 
 
 def test_the_summary_pools_seeds_with_a_wilson_interval(tmp_path):
