@@ -21,7 +21,8 @@ an estimate of the choice with a narrower interval than a closed-loop success ra
 
 For the picks it also reports how far each episode got (`funnel`): the fingers' first close (how far, in xy,
 from the named cube, and the gripper's height then), the named cube held (lifted above 6 cm within 3 cm of the gripper, the expert's own test),
-carried over its goal (held within 3 cm of the named bowl's or bottom cube's xy), and success.
+carried over its goal (held within 3 cm of the named bowl's or bottom cube's xy, and from which step), where it
+was let go (the cube's xy from its goal and its height when the fingers first opened after holding it), and success.
 
 bench/diagnose.py's stage `which` runs it on the budget runs and writes the table of DIAGNOSIS.md section 9.
 """
@@ -67,10 +68,12 @@ def pick_roles(env) -> tuple[np.ndarray, np.ndarray]:
     return objs["target"], objs["goal"][:2]
 
 
-def funnel_step(env, f: dict) -> None:
-    """Update a pick's funnel `f` after a control step: where the fingers first closed (xy cm from the named
-    cube), whether the named cube was held (lifted above 6 cm within 3 cm of the TCP, the expert's own test)
-    and whether it was carried over its goal (held, within 3 cm of the goal's xy)."""
+def funnel_step(env, f: dict, step: int = 0) -> None:
+    """Update a pick's funnel `f` after control step `step`: where the fingers first closed (xy cm from the named
+    cube), whether the named cube was held (lifted above 6 cm within 3 cm of the TCP, the expert's own test),
+    whether (and from which step) it was carried over its goal (held, within 3 cm of the goal's xy), and where
+    the fingers first opened after it was held: the cube's xy cm from its goal and its height then (a stack
+    needs 2 cm; the expert releases over the goal at ~4-5 cm)."""
     from dustdata.sim.dustbench.experts import held
 
     cube, goal = pick_roles(env)
@@ -79,8 +82,23 @@ def funnel_step(env, f: dict) -> None:
         f["first_close_cm"] = round(float(np.linalg.norm(cube[:2] - tcp[:2])) * 100, 2)
         f["first_close_z_cm"] = round(float(tcp[2]) * 100, 2)   # the TCP's height (the expert grasps at ~2 cm)
     holding = held(env, f"cube{env.layout['target']}")
+    if f["held"] and f.get("release_cm") is None and env.robot.closure(env.data) < 0.5:
+        f["release_cm"] = round(float(np.linalg.norm(cube[:2] - goal)) * 100, 2)
+        f["release_z_cm"] = round(float(cube[2]) * 100, 2)
     f["held"] = f["held"] or holding
-    f["over_goal"] = f["over_goal"] or (holding and bool(np.linalg.norm(cube[:2] - goal) < 0.03))
+    if holding and f.get("over_goal_step") is None and np.linalg.norm(cube[:2] - goal) < 0.03:
+        f["over_goal_step"] = step
+    f["over_goal"] = f["over_goal"] or f.get("over_goal_step") is not None
+
+
+def released(funnels: list[dict]) -> dict:
+    """How many held cubes were let go, and where (the medians of the cube's xy cm from its goal and its height
+    then), and the median step at which a cube first came over its goal."""
+    def median(key):
+        v = sorted(f[key] for f in funnels if f.get(key) is not None)
+        return v[len(v) // 2] if v else None
+    return {"released": sum(f.get("release_cm") is not None for f in funnels), "release_cm_median": median("release_cm"),
+            "release_z_cm_median": median("release_z_cm"), "over_goal_step_median": median("over_goal_step")}
 
 
 def episode(rollouts, task: str, seed: int, setting, expert_steps: int = 0) -> dict:
@@ -89,7 +107,8 @@ def episode(rollouts, task: str, seed: int, setting, expert_steps: int = 0) -> d
     best = np.full(len(xy0), np.inf)
     done, info, steps, grasped = False, {"success": False}, 0, False
     picks = task in PICKS
-    funnel = {"first_close_cm": None, "first_close_z_cm": None, "held": False, "over_goal": False}
+    funnel = {"first_close_cm": None, "first_close_z_cm": None, "held": False, "over_goal": False,
+              "over_goal_step": None, "release_cm": None, "release_z_cm": None}
     expert = None
     if expert_steps:   # the scripted expert drives the first steps (it has chosen the named object), then the policy
         from pipelines.evaluate import ExpertPolicy
@@ -110,7 +129,7 @@ def episode(rollouts, task: str, seed: int, setting, expert_steps: int = 0) -> d
                 best = np.minimum(best, np.linalg.norm(candidates(env)[0] - tcp[:2], axis=1))
                 grasped = picks and env.robot.closure(env.data) > 0.5
             if picks:
-                funnel_step(env, funnel)
+                funnel_step(env, funnel, steps)
             if done:
                 break
     return {"seed": seed, "success": bool(info["success"]), "target": target, "closest": int(np.argmin(best)),
@@ -183,7 +202,7 @@ def which(policy_spec, weights: str = "auto", tasks=tuple(CANDIDATES), episodes:
                 "first_close_cm_median": closes[len(closes) // 2] if closes else None,
                 "first_close_z_cm_median": heights[len(heights) // 2] if heights else None,
                 "held": sum(r["funnel"]["held"] for r in rows), "over_goal": sum(r["funnel"]["over_goal"] for r in rows),
-                "successes": report["tasks"][task]["successes"]}
+                **released([r["funnel"] for r in rows]), "successes": report["tasks"][task]["successes"]}
         if log:
             log(f"{task} {count} successes {report['tasks'][task]['successes']}"
                 + (f" funnel {report['tasks'][task]['funnel']}" if task in PICKS else ""))

@@ -20,5 +20,9 @@ def test_the_expert_reaches_holds_and_carries_the_named_cube_and_presses_the_nam
         assert 1.0 < f["first_close_z_cm_median"] < 3.5   # at the cube's half height (2 cm), give or take the fingers
         ep = t["episodes"][0]["funnel"]
         assert ep["held"] and ep["over_goal"] and ep["first_close_cm"] == f["first_close_cm_median"]
+        # it lets go over the goal (a stack needs 2 cm), after it came over it
+        assert f["released"] == 1 and 0 <= ep["release_cm"] == f["release_cm_median"] < 2.0
+        assert 0 < ep["over_goal_step"] == f["over_goal_step_median"] < t["episodes"][0]["steps"]
+        assert ep["release_z_cm"] is not None
     press = report["tasks"]["press_button"]
     assert press["target"] == 1 and press["successes"] == 1 and "funnel" not in press
