@@ -85,6 +85,8 @@ def funnel_step(env, f: dict, step: int = 0) -> None:
     if f["held"] and f.get("release_cm") is None and env.robot.closure(env.data) < 0.5:
         f["release_cm"] = round(float(np.linalg.norm(cube[:2] - goal)) * 100, 2)
         f["release_z_cm"] = round(float(cube[2]) * 100, 2)
+        f["release_dxy_cm"] = ((cube[:2] - goal) * 100).round(2).tolist()   # the cube's offset from its goal
+        f["release_tcp_dxy_cm"] = ((tcp[:2] - goal) * 100).round(2).tolist()   # the gripper's
     f["held"] = f["held"] or holding
     if holding and f.get("over_goal_step") is None and np.linalg.norm(cube[:2] - goal) < 0.03:
         f["over_goal_step"] = step
