@@ -364,8 +364,9 @@ def _decision_keys(i: int, datasets: list[_Dataset], n: int) -> dict[str, frozen
         for url in d.urls:
             try:
                 since, _, _ = shard_decision_steps(url, binary)
-            except (DatasetError, KeyError, ValueError) as exc:
-                raise LoaderError(f"mixture entry {i} ({url}): decisions cannot read its actions ({exc})") from None
+            except (DatasetError, KeyError, ValueError) as exc:   # skipped, as the reader skips a corrupt shard
+                log.warning("mixture entry %d (%s): shard skipped, its actions cannot be read (%s)", i, url, exc)
+                since = {}
             out[url] = frozenset(k for k, s in since.items() if s < n)
     return out
 

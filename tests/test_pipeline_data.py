@@ -506,6 +506,23 @@ def test_a_corrupt_shard_is_skipped_counted_and_logged(data, tmp_path, caplog, w
         assert "shard-000002.tar: shard skipped" in caplog.text
 
 
+def test_a_decisions_entry_skips_a_shard_whose_actions_cannot_be_read(data, tmp_path, caplog):
+    root = tmp_path / "six"
+    shutil.copytree(data.six, root)
+    bad = root / "shards" / "shard-000002.tar"
+    bad.write_bytes(bad.read_bytes()[:7000])
+    with caplog.at_level(logging.WARNING, logger="pipelines.data"):
+        spec = MixtureSpec.from_config([{"path": str(root), "decisions": 2}], vision_grid=4)
+    assert "shard-000002.tar): shard skipped, its actions cannot be read" in caplog.text
+    # its keys are not drawn; every other shard's are the intact dataset's
+    whole = MixtureSpec.from_config([{"path": str(data.six), "decisions": 2}], vision_grid=4).sources[0].drawn
+    got = {Path(u).name: v for u, v in spec.sources[0].drawn.items()}
+    assert got.pop("shard-000002.tar") == frozenset() and whole.pop(str(data.six / "shards" / "shard-000002.tar"))
+    assert got == {Path(u).name: v for u, v in whole.items()}
+    keys = [k for b in take(spec, 4, batch_size=8) for k in b["keys"]]
+    assert keys and not any(k.startswith("synthetic_000_00002") for k in keys)
+
+
 def test_a_shard_cut_between_samples_is_skipped(data, tmp_path):
     import tarfile
 
