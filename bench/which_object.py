@@ -68,12 +68,12 @@ def pick_roles(env) -> tuple[np.ndarray, np.ndarray]:
     return objs["target"], objs["goal"][:2]
 
 
-def funnel_step(env, f: dict, step: int = 0) -> None:
+def funnel_step(env, f: dict, step: int) -> None:
     """Update a pick's funnel `f` after control step `step`: where the fingers first closed (xy cm from the named
     cube), whether the named cube was held (lifted above 6 cm within 3 cm of the TCP, the expert's own test),
     whether (and from which step) it was carried over its goal (held, within 3 cm of the goal's xy), and where
     the fingers first opened after it was held: the cube's xy cm from its goal and its height then (a stack
-    needs 2 cm; the expert releases over the goal at ~4-5 cm)."""
+    needs 2 cm; the expert lets go 0.3 cm from it, a stack's cube at ~6 cm, a bowl's at ~2)."""
     from dustdata.sim.dustbench.experts import held
 
     cube, goal = pick_roles(env)
@@ -82,25 +82,28 @@ def funnel_step(env, f: dict, step: int = 0) -> None:
         f["first_close_cm"] = round(float(np.linalg.norm(cube[:2] - tcp[:2])) * 100, 2)
         f["first_close_z_cm"] = round(float(tcp[2]) * 100, 2)   # the TCP's height (the expert grasps at ~2 cm)
     holding = held(env, f"cube{env.layout['target']}")
-    if f["held"] and f.get("release_cm") is None and env.robot.closure(env.data) < 0.5:
+    if f["held"] and f["release_cm"] is None and env.robot.closure(env.data) < 0.5:
         f["release_cm"] = round(float(np.linalg.norm(cube[:2] - goal)) * 100, 2)
         f["release_z_cm"] = round(float(cube[2]) * 100, 2)
         f["release_dxy_cm"] = ((cube[:2] - goal) * 100).round(2).tolist()   # the cube's offset from its goal
         f["release_tcp_dxy_cm"] = ((tcp[:2] - goal) * 100).round(2).tolist()   # the gripper's
     f["held"] = f["held"] or holding
-    if holding and f.get("over_goal_step") is None and np.linalg.norm(cube[:2] - goal) < 0.03:
+    if holding and f["over_goal_step"] is None and np.linalg.norm(cube[:2] - goal) < 0.03:
         f["over_goal_step"] = step
-    f["over_goal"] = f["over_goal"] or f.get("over_goal_step") is not None
+    f["over_goal"] = f["over_goal_step"] is not None
 
 
-def released(funnels: list[dict]) -> dict:
-    """How many held cubes were let go, and where (the medians of the cube's xy cm from its goal and its height
-    then), and the median step at which a cube first came over its goal."""
+def funnel_summary(funnels: list[dict], reached: int, successes: int) -> dict:
+    """A pick task's funnel over its episodes: counts, and the medians (upper) of each measure where it was taken."""
     def median(key):
-        v = sorted(f[key] for f in funnels if f.get(key) is not None)
+        v = sorted(f[key] for f in funnels if f[key] is not None)
         return v[len(v) // 2] if v else None
-    return {"released": sum(f.get("release_cm") is not None for f in funnels), "release_cm_median": median("release_cm"),
-            "release_z_cm_median": median("release_z_cm"), "over_goal_step_median": median("over_goal_step")}
+    return {"reached": reached, "closed": sum(f["first_close_cm"] is not None for f in funnels),
+            "first_close_cm_median": median("first_close_cm"), "first_close_z_cm_median": median("first_close_z_cm"),
+            "held": sum(f["held"] for f in funnels), "over_goal": sum(f["over_goal"] for f in funnels),
+            "released": sum(f["release_cm"] is not None for f in funnels), "release_cm_median": median("release_cm"),
+            "release_z_cm_median": median("release_z_cm"), "over_goal_step_median": median("over_goal_step"),
+            "successes": successes}
 
 
 def episode(rollouts, task: str, seed: int, setting, expert_steps: int = 0) -> dict:
@@ -110,7 +113,8 @@ def episode(rollouts, task: str, seed: int, setting, expert_steps: int = 0) -> d
     done, info, steps, grasped = False, {"success": False}, 0, False
     picks = task in PICKS
     funnel = {"first_close_cm": None, "first_close_z_cm": None, "held": False, "over_goal": False,
-              "over_goal_step": None, "release_cm": None, "release_z_cm": None}
+              "over_goal_step": None, "release_cm": None, "release_z_cm": None, "release_dxy_cm": None,
+              "release_tcp_dxy_cm": None}
     expert = None
     if expert_steps:   # the scripted expert drives the first steps (it has chosen the named object), then the policy
         from pipelines.evaluate import ExpertPolicy
@@ -197,14 +201,8 @@ def which(policy_spec, weights: str = "auto", tasks=tuple(CANDIDATES), episodes:
             count[r["went"]] += 1
         report["tasks"][task] = {**count, "successes": sum(r["success"] for r in rows), "episodes": rows}
         if task in PICKS:   # how far the picks get: reached the named cube, held it, carried it over its goal
-            closes = sorted(r["funnel"]["first_close_cm"] for r in rows if r["funnel"]["first_close_cm"] is not None)
-            heights = sorted(r["funnel"]["first_close_z_cm"] for r in rows if r["funnel"]["first_close_z_cm"] is not None)
-            report["tasks"][task]["funnel"] = {
-                "reached": count["target"], "closed": len(closes),
-                "first_close_cm_median": closes[len(closes) // 2] if closes else None,
-                "first_close_z_cm_median": heights[len(heights) // 2] if heights else None,
-                "held": sum(r["funnel"]["held"] for r in rows), "over_goal": sum(r["funnel"]["over_goal"] for r in rows),
-                **released([r["funnel"] for r in rows]), "successes": report["tasks"][task]["successes"]}
+            report["tasks"][task]["funnel"] = funnel_summary([r["funnel"] for r in rows], count["target"],
+                                                             report["tasks"][task]["successes"])
         if log:
             log(f"{task} {count} successes {report['tasks'][task]['successes']}"
                 + (f" funnel {report['tasks'][task]['funnel']}" if task in PICKS else ""))

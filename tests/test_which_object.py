@@ -23,6 +23,7 @@ def test_the_expert_reaches_holds_and_carries_the_named_cube_and_presses_the_nam
         # it lets go over the goal (a stack needs 2 cm), after it came over it
         assert f["released"] == 1 and 0 <= ep["release_cm"] == f["release_cm_median"] < 2.0
         assert 0 < ep["over_goal_step"] == f["over_goal_step_median"] < t["episodes"][0]["steps"]
-        assert ep["release_z_cm"] is not None
+        # the cube let go on top of the bottom cube (6 cm up) for a stack, in the bowl (below 4 cm) for the bowl
+        assert 5.0 < ep["release_z_cm"] < 7.0 if task == "stack_cube" else ep["release_z_cm"] < 4.0
     press = report["tasks"]["press_button"]
     assert press["target"] == 1 and press["successes"] == 1 and "funnel" not in press
