@@ -138,6 +138,9 @@ ARMS = {
                   lambda raw: {**raw, "steps": 4500}),
     "steps9000": ("9000 steps (the cosine over them): twice the shipped config's (note 77: at 4500 the picks underfit "
                   "their own training data, and fit it better than at 3000)", lambda raw: {**raw, "steps": 9000}),
+    "steps18000": ("18000 steps (the cosine over them): four times the shipped config's (note 81: at 9000 the picks "
+                   "reach their second decision, and the transport chunks still miss the demos' own by ~3 cm)",
+                   lambda raw: {**raw, "steps": 18000}),
     "steps3000": ("3000 steps (the cosine over them): the shipped config before note 76, and the base of every arm "
                   "run before it (notes 74-76)", lambda raw: {**raw, "steps": 3000}),
     "shift0": ("no random shift of the training frames (`frame_shift = 0`, the config's default 4): on the side camera "
