@@ -138,6 +138,9 @@ ARMS = {
                   lambda raw: {**raw, "steps": 4500}),
     "steps9000": ("9000 steps (the cosine over them): twice the shipped config's (note 77: at 4500 the picks underfit "
                   "their own training data, and fit it better than at 3000)", lambda raw: {**raw, "steps": 9000}),
+    "steps13500": ("13500 steps (the cosine over them): three times the shipped config's, about the reproduction's "
+                   "budget (30 min of the Intel kind, ~90 min of the AMD EPYC kind by the guide's ~3x)",
+                   lambda raw: {**raw, "steps": 13500}),
     "steps18000": ("18000 steps (the cosine over them): four times the shipped config's (note 81: at 9000 the picks "
                    "reach their second decision, and the transport chunks still miss the demos' own by ~3 cm)",
                    lambda raw: {**raw, "steps": 18000}),

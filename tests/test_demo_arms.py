@@ -88,6 +88,7 @@ def test_the_arms_change_what_they_say(recorded, tmp_path):
     assert demo["steps"] == 4500 and arm("steps4500") == demo   # the shipped config since note 76
     assert {**arm("steps3000"), "steps": 4500} == demo and arm("steps3000")["steps"] == 3000
     assert {**arm("steps9000"), "steps": 4500} == demo and arm("steps9000")["steps"] == 9000
+    assert {**arm("steps13500"), "steps": 4500} == demo and arm("steps13500")["steps"] == 13500
     assert {**arm("steps18000"), "steps": 4500} == demo and arm("steps18000")["steps"] == 18000
     assert arm("shift0")["frame_shift"] == 0 and "frame_shift" not in demo   # the config's default 4 otherwise
     assert {k: v for k, v in arm("shift0").items() if k != "frame_shift"} == demo
