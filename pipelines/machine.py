@@ -1,15 +1,37 @@
-"""Where a run ran: the CPU model, written beside every wall time (the machine kinds differ ~3x in speed)."""
+"""Where a run ran: the CPU, written beside every wall time (the machine kinds differ up to ~3x in speed).
+
+lscpu's model name alone does not tell the kinds apart: two machines both named "AMD EPYC" have differed ~1.6x
+in this project's training step (one without AVX-512, one of CPU family 26 with it), so the family, the model
+number and whether AVX-512 is there are written beside the name."""
 from __future__ import annotations
 
 import platform
 from pathlib import Path
 
 
+def describe_cpu(cpuinfo: str) -> str:
+    """`/proc/cpuinfo`'s first processor as "NAME (family F, model M, AVX-512|no AVX-512)"."""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            if fields:
+                break                      # the first processor's block is enough
+            continue
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name")
+    if not name:
+        return ""
+    extra = [f"family {fields['cpu family']}"] if "cpu family" in fields else []
+    extra += [f"model {fields['model']}"] if "model" in fields else []
+    if "flags" in fields:
+        extra.append("AVX-512" if "avx512f" in fields["flags"].split() else "no AVX-512")
+    return f"{name} ({', '.join(extra)})" if extra else name
+
+
 def cpu_model() -> str:
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+        described = describe_cpu(Path("/proc/cpuinfo").read_text())
     except OSError:
-        pass
-    return platform.processor()
+        described = ""
+    return described or platform.processor()
