@@ -1,8 +1,8 @@
 """Where a run ran: the CPU, written beside every wall time (the machine kinds differ up to ~3x in speed).
 
-lscpu's model name alone does not tell the kinds apart: two machines both named "AMD EPYC" have differed ~1.6x
-in this project's training step (one without AVX-512, one of CPU family 26 with it), so the family, the model
-number and whether AVX-512 is there are written beside the name."""
+lscpu's model name alone does not tell the kinds apart: two machines both named "AMD EPYC" have differed
+~1.15-1.25x in this project's training step (0.26 against 0.33 s median; one without AVX-512, one of CPU
+family 26 with it), so the family, the model number and whether AVX-512 is there are written beside the name."""
 from __future__ import annotations
 
 import platform
