@@ -100,6 +100,8 @@ class TrainConfig:
     ema: float = 0.0                               # EMA decay of the weights; 0 = off
     compile: bool = False
     bf16: bool = True                              # autocast on CUDA
+    cpu_bf16: bool = False                         # autocast to bfloat16 on the CPU too: for CPUs with bf16
+                                                   # instructions (avx512_bf16, amx_bf16); slower without them
     num_workers: int = 2
     shuffle: int = 1000
     log_every: int = 10

@@ -29,6 +29,17 @@ def describe_cpu(cpuinfo: str) -> str:
     return f"{name} ({', '.join(extra)})" if extra else name
 
 
+def cpu_bf16_support(cpuinfo: str | None = None) -> bool:
+    """Whether the CPU has bfloat16 dot-product instructions (AVX512_BF16 or AMX-BF16) for `cpu_bf16` training."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return False
+    flags = next((line.partition(":")[2].split() for line in cpuinfo.splitlines() if line.startswith("flags")), [])
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
 def cpu_model() -> str:
     try:
         described = describe_cpu(Path("/proc/cpuinfo").read_text())

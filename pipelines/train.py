@@ -123,6 +123,11 @@ class Trainer:
         self.main = self.rank == 0
         want = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
         self.device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if want == "cuda" else want)
+        if cfg.cpu_bf16 and self.device.type == "cpu" and self.main:
+            from pipelines.machine import cpu_bf16_support
+            if not cpu_bf16_support():
+                log.warning("cpu_bf16 = true on a CPU without bf16 instructions (no avx512_bf16 or amx_bf16 in "
+                            "/proc/cpuinfo): bfloat16 is emulated there and usually slower than float32")
         self.out = Path(cfg.out)
         self.spec = mixture_spec(cfg)
         info = self.spec.info()
@@ -349,7 +354,10 @@ class Trainer:
     def train_step(self, it) -> dict:
         cfg, t0 = self.cfg, time.perf_counter()
         data_time, parts_sum, total_sum, keys = 0.0, {}, 0.0, []
-        autocast = torch.autocast("cuda", torch.bfloat16) if self.device.type == "cuda" and cfg.bf16 else nullcontext()
+        if self.device.type == "cuda" and cfg.bf16 or self.device.type == "cpu" and cfg.cpu_bf16:
+            autocast = torch.autocast(self.device.type, torch.bfloat16)
+        else:
+            autocast = nullcontext()
         for micro in range(cfg.grad_accum):
             batch, wait = self._batch(it)
             data_time += wait

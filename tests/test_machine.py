@@ -23,3 +23,12 @@ def test_a_cpuinfo_without_a_model_name_falls_back():
     assert describe_cpu("processor\t: 0\nflags\t: fpu\n") == ""
     assert describe_cpu("model name\t: Some CPU\n") == "Some CPU"
     assert isinstance(cpu_model(), str)
+
+
+def test_bf16_support_reads_the_flags():
+    from pipelines.machine import cpu_bf16_support
+
+    assert not cpu_bf16_support(ZEN5)
+    assert cpu_bf16_support(ZEN5.replace("avx512bw", "avx512bw avx512_bf16"))
+    assert cpu_bf16_support("flags\t: fpu amx_tile amx_bf16\n")
+    assert not cpu_bf16_support("")

@@ -216,3 +216,29 @@ def test_the_ema_forgets_the_initialization_at_the_warmed_up_rate(data, tmp_path
     for k, v in trainer.model.state_dict().items():
         if v.dtype.is_floating_point:
             torch.testing.assert_close(trainer.ema[k], 2 / 11 * before[k] + 9 / 11 * v)
+
+
+def test_cpu_bf16_autocasts_the_step_and_keeps_float32_weights(data, tmp_path):
+    plain = config(tmp_path / "fp32", [data.franka], steps=2, ckpt_every=2)
+    Trainer(plain).fit()
+    cfg = config(tmp_path / "bf16", [data.franka], steps=2, ckpt_every=2, cpu_bf16=True)
+    trainer = Trainer(cfg)
+    seen = []
+    real = torch.nn.functional.linear
+
+    def records(x, w, b=None):   # what the matmuls run in
+        out = real(x, w, b)
+        seen.append(out.dtype)
+        return out
+
+    torch.nn.functional.linear = records
+    try:
+        trainer.fit()
+    finally:
+        torch.nn.functional.linear = real
+    a, b = metrics(Path(plain.out)), metrics(Path(cfg.out))
+    assert all(math.isfinite(m["loss"]) for m in b)
+    assert torch.bfloat16 in seen
+    assert a[0]["loss"] != b[0]["loss"]   # the same batch and noise, computed in bfloat16
+    assert all(v.dtype == torch.float32 for v in checkpoint.load_weights(Path(cfg.out) / "ckpt-0000002").values()
+               if v.is_floating_point())
