@@ -101,7 +101,9 @@ class TrainConfig:
     compile: bool = False
     bf16: bool = True                              # autocast on CUDA
     cpu_bf16: bool = False                         # autocast to bfloat16 on the CPU too: for CPUs with bf16
-                                                   # instructions (avx512_bf16, amx_bf16); slower without them
+                                                   # instructions (avx512_bf16, amx_bf16) and wide models; on a
+                                                   # Zen 5 the bare head's step was 1.17x (width 128) and 1.81x
+                                                   # (width 512) faster, demo_joint.toml's 1.12x slower
     num_workers: int = 2
     shuffle: int = 1000
     log_every: int = 10
