@@ -1,7 +1,7 @@
 """Where a run ran: the CPU, written beside every wall time (the machine kinds differ up to ~3x in speed).
 
 lscpu's model name alone does not tell the kinds apart: two machines both named "AMD EPYC" have differed
-~1.15-1.25x in this project's training step (0.26 against 0.33 s median; one without AVX-512, one of CPU
+~1.15-1.25x in this project's training step (0.24-0.26 against 0.33 s median; one without AVX-512, one of CPU
 family 26 with it), so the family, the model number and whether AVX-512 is there are written beside the name."""
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import platform
 from pathlib import Path
 
 
-def describe_cpu(cpuinfo: str) -> str:
-    """`/proc/cpuinfo`'s first processor as "NAME (family F, model M, AVX-512|no AVX-512)"."""
+def first_processor(cpuinfo: str) -> dict[str, str]:
+    """The fields of `/proc/cpuinfo`'s first processor block."""
     fields: dict[str, str] = {}
     for line in cpuinfo.splitlines():
         if not line.strip():
@@ -19,6 +19,12 @@ def describe_cpu(cpuinfo: str) -> str:
             continue
         key, _, value = line.partition(":")
         fields.setdefault(key.strip(), value.strip())
+    return fields
+
+
+def describe_cpu(cpuinfo: str) -> str:
+    """`/proc/cpuinfo`'s first processor as "NAME (family F, model M, AVX-512|no AVX-512)"."""
+    fields = first_processor(cpuinfo)
     name = fields.get("model name")
     if not name:
         return ""
@@ -36,7 +42,7 @@ def cpu_bf16_support(cpuinfo: str | None = None) -> bool:
             cpuinfo = Path("/proc/cpuinfo").read_text()
         except OSError:
             return False
-    flags = next((line.partition(":")[2].split() for line in cpuinfo.splitlines() if line.startswith("flags")), [])
+    flags = first_processor(cpuinfo).get("flags", "").split()
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 

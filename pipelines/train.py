@@ -34,6 +34,7 @@ from pipelines import checkpoint
 from pipelines.condition import instruction_channel, whitening_blocks
 from pipelines.config import ConfigError, TrainConfig, load
 from pipelines.data import LoaderError, MixtureSpec, loader_state, make_loader
+from pipelines.machine import cpu_bf16_support
 
 log = logging.getLogger("dustdata.train")
 WM_MODELS = ("dust", "dit_decoupled", "mmdit_joint")
@@ -124,7 +125,6 @@ class Trainer:
         want = cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
         self.device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if want == "cuda" else want)
         if cfg.cpu_bf16 and self.device.type == "cpu" and self.main:
-            from pipelines.machine import cpu_bf16_support
             if not cpu_bf16_support():
                 log.warning("cpu_bf16 = true on a CPU without bf16 instructions (no avx512_bf16 or amx_bf16 in "
                             "/proc/cpuinfo): bfloat16 is emulated there and usually slower than float32")

@@ -218,7 +218,7 @@ def test_the_ema_forgets_the_initialization_at_the_warmed_up_rate(data, tmp_path
             torch.testing.assert_close(trainer.ema[k], 2 / 11 * before[k] + 9 / 11 * v)
 
 
-def test_cpu_bf16_autocasts_the_step_and_keeps_float32_weights(data, tmp_path):
+def test_cpu_bf16_autocasts_the_step_and_keeps_float32_weights(data, tmp_path, monkeypatch):
     plain = config(tmp_path / "fp32", [data.franka], steps=2, ckpt_every=2)
     Trainer(plain).fit()
     cfg = config(tmp_path / "bf16", [data.franka], steps=2, ckpt_every=2, cpu_bf16=True)
@@ -231,14 +231,25 @@ def test_cpu_bf16_autocasts_the_step_and_keeps_float32_weights(data, tmp_path):
         seen.append(out.dtype)
         return out
 
-    torch.nn.functional.linear = records
-    try:
-        trainer.fit()
-    finally:
-        torch.nn.functional.linear = real
+    monkeypatch.setattr(torch.nn.functional, "linear", records)
+    trainer.fit()
+    monkeypatch.undo()
     a, b = metrics(Path(plain.out)), metrics(Path(cfg.out))
     assert all(math.isfinite(m["loss"]) for m in b)
     assert torch.bfloat16 in seen
     assert a[0]["loss"] != b[0]["loss"]   # the same batch and noise, computed in bfloat16
     assert all(v.dtype == torch.float32 for v in checkpoint.load_weights(Path(cfg.out) / "ckpt-0000002").values()
                if v.is_floating_point())
+
+
+def test_cpu_bf16_warns_on_a_cpu_without_bf16_instructions(data, tmp_path, monkeypatch, caplog):
+    import pipelines.train as train
+
+    monkeypatch.setattr(train, "cpu_bf16_support", lambda: False)
+    with caplog.at_level("WARNING", logger="dustdata.train"):
+        Trainer(config(tmp_path / "emulated", [data.franka], steps=1, cpu_bf16=True))
+    assert any("without bf16 instructions" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="dustdata.train"):
+        Trainer(config(tmp_path / "fp32", [data.franka], steps=1))
+    assert not any("bf16" in r.getMessage() for r in caplog.records)
