@@ -6,11 +6,13 @@
 `make demo` trains one config (pipelines/configs/demo_joint.toml) on one seed. Whether a change to its
 mixture helps the policy is a comparison of closed-loop success between arms on the same recorded data,
 over several seeds, with each arm one change away from the demo's config (ARMS below; the shipped config
-trains the robot alone, and the arms add the other recorded data to it in the ways measured in notes 73-75). Each (arm, seed)
-trains with `dustdata train` (the config is written beside the run as config.toml) and is evaluated with
-`dustdata eval` on the demo's tasks and episodes; finished runs and evaluations are kept, so a re-run
-resumes. Out: DIR/summary.json and DIR/summary.md (per-task successes per seed, each arm's pooled success
-with its 95% Wilson interval, its training time and its training action loss), and the JSON on stdout.
+trains the robot alone, and the arms add the other recorded data to it in the ways measured in notes 73-75).
+Each (arm, seed) trains with `dustdata train` (its config is written beside the run as DIR/ARM_sSEED.toml) and is
+evaluated with `dustdata eval` on the demo's tasks and episodes; finished runs and evaluations are kept, so a re-run
+resumes. An arm that keeps an EMA of the weights is evaluated with it and, on the same episodes, with its raw
+weights (DIR/ARM_sSEED.eval_raw), and the summary pairs the two. Out: DIR/summary.json and DIR/summary.md
+(per-task successes per seed, each arm's pooled success with its 95% Wilson interval, its training time and its
+training action loss), and the JSON on stdout.
 --data is the demo's `out/demo/data` (`python -m pipelines.demo` records it; robot, human, video).
 """
 from __future__ import annotations
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import math
 import sys
 import time
 import tomllib
@@ -141,6 +144,10 @@ ARMS = {
     "steps13500": ("13500 steps (the cosine over them): three times the shipped config's, about the reproduction's "
                    "budget (30 min of the Intel kind, ~90 min of the AMD EPYC kind by the guide's ~3x)",
                    lambda raw: {**raw, "steps": 13500}),
+    "steps13500_ema": ("`steps13500` keeping an EMA of the weights (`ema = 0.999`, with the trainer's warm-up), "
+                       "evaluated with them (DIAGNOSIS.md section 6: the privileged head's EMA weights 63% against "
+                       "its raw 48%, paired p = 0.049; never measured on the patches recipe)",
+                       lambda raw: {**raw, "steps": 13500, "ema": 0.999}),
     "steps18000": ("18000 steps (the cosine over them): four times the shipped config's (note 81: at 9000 the picks "
                    "reach their second decision, and the transport chunks still miss the demos' own by ~3 cm)",
                    lambda raw: {**raw, "steps": 18000}),
@@ -192,6 +199,19 @@ def successes(results: dict) -> dict[str, tuple[int, int]]:
     return {t: (v["successes"], v["episodes"]) for t, v in tasks.items()}
 
 
+def paired(a: dict, b: dict) -> dict:
+    """Two evaluations of the same episodes (results.json, matched by task and episode seed): the episodes that
+    succeed only in a, only in b, and the two-sided sign test's p over those that differ."""
+    def won(results: dict) -> dict:
+        return {(e["task"], e["seed"]): bool(e["success"]) for e in results["settings"][0].get("episodes", [])}
+    wa, wb = won(a), won(b)
+    both = wa.keys() & wb.keys()
+    only_a, only_b = sum(wa[k] and not wb[k] for k in both), sum(wb[k] and not wa[k] for k in both)
+    n = only_a + only_b
+    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2 ** n) if n else 1.0
+    return {"episodes": len(both), "only_a": only_a, "only_b": only_b, "sign_test_p": round(p, 4)}
+
+
 def summarize(out: Path, arms: list[str], seeds: list[int]) -> dict:
     from pipelines.evaluate import wilson
     from reproduce import final_action_loss   # bench/: the same training-loss summary as the reproduction's
@@ -213,6 +233,12 @@ def summarize(out: Path, arms: list[str], seeds: list[int]) -> dict:
             per_seed[seed] = {"successes": s, "episodes": n, "tasks": {t: v[0] for t, v in tasks.items()},
                               "train_s": timing.get("train_s"), "median_step_s": round(steps[len(steps) // 2], 3)
                               if steps else None, "action_loss_last20": None if loss is None else round(loss, 4)}
+            raw = out / f"{arm}_s{seed}.eval_raw" / "results.json"   # a run with an EMA: its raw weights too
+            if raw.exists():
+                raw_res = json.loads(raw.read_text())
+                per_seed[seed]["raw"] = {"successes": sum(v[0] for v in successes(raw_res).values()),
+                                         "tasks": {t: v[0] for t, v in successes(raw_res).items()},
+                                         "ema_vs_raw": paired(json.loads(results.read_text()), raw_res)}
         if per_seed:
             lo, hi = wilson(*total)
             res["arms"][arm] = {"change": ARMS[arm][0] if arm in ARMS else arm, "seeds": per_seed,
@@ -234,6 +260,17 @@ def markdown(res: dict, cpu: str) -> str:
             tasks = ", ".join(f"{t} {v}" for t, v in s["tasks"].items())
             lines.append(f"| {arm} | {seed} | {s['successes']}/{s['episodes']} | {tasks} | {s['train_s']} | "
                          f"{s['median_step_s']} | {s['action_loss_last20']} |")
+    raws = [(arm, seed, s) for arm, a in res["arms"].items() for seed, s in a["seeds"].items() if "raw" in s]
+    if raws:
+        lines += ["", "Runs that kept an EMA of the weights are evaluated with it (the rows above) and with their raw "
+                  "weights, on the same episodes; the sign test counts the episodes that succeed with one only.", "",
+                  "| arm | seed | EMA | raw | raw per task | only EMA | only raw | sign test p |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for arm, seed, s in raws:
+            r, pr = s["raw"], s["raw"]["ema_vs_raw"]
+            tasks = ", ".join(f"{t} {v}" for t, v in r["tasks"].items())
+            lines.append(f"| {arm} | {seed} | {s['successes']}/{s['episodes']} | {r['successes']}/{s['episodes']} | "
+                         f"{tasks} | {pr['only_a']} | {pr['only_b']} | {pr['sign_test_p']} |")
     lines += ["", "| arm | change | pooled success | 95% CI |", "|---|---|---|---|"]
     for arm, a in res["arms"].items():
         p = a["pooled"]
@@ -280,6 +317,13 @@ def main() -> int:
                              "--tasks", args.tasks, "--episodes", str(args.episodes), "--workers", "2",
                              "--out", str(ev), "--video", "0"]):
                     raise SystemExit(f"demo_arms: evaluating {run} failed")
+            raw = run.parent / f"{run.name}.eval_raw"
+            if tomllib.loads((run.parent / f"{run.name}.toml").read_text()).get("ema", 0) > 0 and not (raw / "results.json").exists():
+                print(f"== {arm} seed {seed}: dustdata eval --weights raw", file=sys.stderr, flush=True)
+                if dustdata(["eval", str(run), "--bench", "dustbench", "--embodiment", "dustbench_cartesian",
+                             "--tasks", args.tasks, "--episodes", str(args.episodes), "--workers", "2",
+                             "--out", str(raw), "--video", "0", "--weights", "raw"]):
+                    raise SystemExit(f"demo_arms: evaluating {run}'s raw weights failed")
     res = summarize(args.out, arms, seeds)
     res["cpu"] = cpu_model()
     (args.out / "summary.json").write_text(json.dumps(res, indent=1))

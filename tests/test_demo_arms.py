@@ -124,3 +124,27 @@ def test_the_summary_pools_seeds_with_a_wilson_interval(tmp_path):
     assert pooled["ci95"][0] < 0.15 < pooled["ci95"][1]
     assert res["arms"]["robot"]["seeds"][0]["action_loss_last20"] == 0.5
     assert "| robot | 0 | 3/20 |" in demo_arms.markdown(res, "cpu")
+
+
+def test_a_run_with_an_ema_is_paired_with_its_raw_weights_episode_by_episode(tmp_path):
+    run = tmp_path / "steps13500_ema_s0"
+    run.mkdir()
+    (run / "metrics.jsonl").write_text(json.dumps({"step": 50, "loss_action": 0.1, "step_time": 0.3}) + "\n")
+
+    def results(wins: list[bool]) -> dict:   # 8 press_button episodes, the same seeds in both evaluations
+        episodes = [{"task": "press_button", "seed": 100 + i, "success": w} for i, w in enumerate(wins)]
+        return {"settings": [{"tasks": {"press_button": {"successes": sum(wins), "episodes": len(wins)}},
+                              "episodes": episodes}]}
+    ema = [True, True, True, True, True, True, False, False]
+    raw = [True, False, False, False, False, False, False, True]
+    for name, wins in ((".eval", ema), (".eval_raw", raw)):
+        (tmp_path / f"{run.name}{name}").mkdir()
+        (tmp_path / f"{run.name}{name}" / "results.json").write_text(json.dumps(results(wins)))
+    s = demo_arms.summarize(tmp_path, ["steps13500_ema"], [0])["arms"]["steps13500_ema"]["seeds"][0]
+    assert (s["successes"], s["raw"]["successes"], s["raw"]["tasks"]) == (6, 2, {"press_button": 2})
+    # 5 episodes succeed with the EMA only, 1 raw only: two-sided sign test 2 * (C(6,0) + C(6,1)) / 2^6
+    assert s["raw"]["ema_vs_raw"] == {"episodes": 8, "only_a": 5, "only_b": 1, "sign_test_p": round(14 / 64, 4)}
+    md = demo_arms.markdown({"arms": {"steps13500_ema": {"change": "x", "seeds": {0: s},
+                                                         "pooled": {"successes": 6, "episodes": 8, "rate": 0.75,
+                                                                    "ci95": [0.4, 0.9]}}}}, "cpu")
+    assert "| steps13500_ema | 0 | 6/8 | 2/8 | press_button 2 | 5 | 1 | 0.2188 |" in md
