@@ -199,6 +199,13 @@ def successes(results: dict) -> dict[str, tuple[int, int]]:
     return {t: (v["successes"], v["episodes"]) for t, v in tasks.items()}
 
 
+def evaluations(run: Path) -> list[tuple[Path, str]]:
+    """Where each evaluation of a run goes, and with which weights (`dustdata eval --weights`): RUN.eval with the
+    default (its EMA when it keeps one), and for a run whose config keeps an EMA, RUN.eval_raw with its raw weights."""
+    ema = tomllib.loads((run.parent / f"{run.name}.toml").read_text()).get("ema", 0) > 0
+    return [(run.parent / f"{run.name}.eval", "auto"), *([(run.parent / f"{run.name}.eval_raw", "raw")] if ema else [])]
+
+
 def paired(a: dict, b: dict) -> dict:
     """Two evaluations of the same episodes (results.json, matched by task and episode seed): the episodes that
     succeed only in a, only in b, and the two-sided sign test's p over those that differ."""
@@ -220,10 +227,11 @@ def summarize(out: Path, arms: list[str], seeds: list[int]) -> dict:
         per_seed, total = {}, [0, 0]
         for seed in seeds:
             run = out / f"{arm}_s{seed}"
-            results = out / f"{arm}_s{seed}.eval" / "results.json"
-            if not results.exists():
+            path = out / f"{arm}_s{seed}.eval" / "results.json"
+            if not path.exists():
                 continue
-            tasks = successes(json.loads(results.read_text()))
+            results = json.loads(path.read_text())
+            tasks = successes(results)
             s, n = sum(v[0] for v in tasks.values()), sum(v[1] for v in tasks.values())
             total = [total[0] + s, total[1] + n]
             timing = json.loads((run / "timing.json").read_text()) if (run / "timing.json").exists() else {}
@@ -236,9 +244,10 @@ def summarize(out: Path, arms: list[str], seeds: list[int]) -> dict:
             raw = out / f"{arm}_s{seed}.eval_raw" / "results.json"   # a run with an EMA: its raw weights too
             if raw.exists():
                 raw_res = json.loads(raw.read_text())
-                per_seed[seed]["raw"] = {"successes": sum(v[0] for v in successes(raw_res).values()),
-                                         "tasks": {t: v[0] for t, v in successes(raw_res).items()},
-                                         "ema_vs_raw": paired(json.loads(results.read_text()), raw_res)}
+                raw_tasks = successes(raw_res)
+                per_seed[seed]["raw"] = {"successes": sum(v[0] for v in raw_tasks.values()),
+                                         "tasks": {t: v[0] for t, v in raw_tasks.items()},
+                                         "ema_vs_raw": paired(results, raw_res)}
         if per_seed:
             lo, hi = wilson(*total)
             res["arms"][arm] = {"change": ARMS[arm][0] if arm in ARMS else arm, "seeds": per_seed,
@@ -301,7 +310,7 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     for arm in ([] if args.report_only else arms):
         for seed in seeds:
-            run, ev = args.out / f"{arm}_s{seed}", args.out / f"{arm}_s{seed}.eval"
+            run = args.out / f"{arm}_s{seed}"
             if not (run / "summary.json").exists():
                 run.mkdir(parents=True, exist_ok=True)
                 cfg = run.parent / f"{run.name}.toml"
@@ -311,19 +320,13 @@ def main() -> int:
                 if dustdata(["train", str(cfg), "--resume", *[a for x in args.set for a in ("--set", x)]]):
                     raise SystemExit(f"demo_arms: training {run} failed")
                 (run / "timing.json").write_text(json.dumps({"train_s": round(time.time() - t), "cpu": cpu_model()}))
-            if not (ev / "results.json").exists():
-                print(f"== {arm} seed {seed}: dustdata eval", file=sys.stderr, flush=True)
-                if dustdata(["eval", str(run), "--bench", "dustbench", "--embodiment", "dustbench_cartesian",
-                             "--tasks", args.tasks, "--episodes", str(args.episodes), "--workers", "2",
-                             "--out", str(ev), "--video", "0"]):
-                    raise SystemExit(f"demo_arms: evaluating {run} failed")
-            raw = run.parent / f"{run.name}.eval_raw"
-            if tomllib.loads((run.parent / f"{run.name}.toml").read_text()).get("ema", 0) > 0 and not (raw / "results.json").exists():
-                print(f"== {arm} seed {seed}: dustdata eval --weights raw", file=sys.stderr, flush=True)
-                if dustdata(["eval", str(run), "--bench", "dustbench", "--embodiment", "dustbench_cartesian",
-                             "--tasks", args.tasks, "--episodes", str(args.episodes), "--workers", "2",
-                             "--out", str(raw), "--video", "0", "--weights", "raw"]):
-                    raise SystemExit(f"demo_arms: evaluating {run}'s raw weights failed")
+            for ev, weights in evaluations(run):
+                if not (ev / "results.json").exists():
+                    print(f"== {arm} seed {seed}: dustdata eval --weights {weights}", file=sys.stderr, flush=True)
+                    if dustdata(["eval", str(run), "--bench", "dustbench", "--embodiment", "dustbench_cartesian",
+                                 "--tasks", args.tasks, "--episodes", str(args.episodes), "--workers", "2",
+                                 "--out", str(ev), "--video", "0", "--weights", weights]):
+                        raise SystemExit(f"demo_arms: evaluating {run} ({weights} weights) failed")
     res = summarize(args.out, arms, seeds)
     res["cpu"] = cpu_model()
     (args.out / "summary.json").write_text(json.dumps(res, indent=1))

@@ -148,3 +148,12 @@ def test_a_run_with_an_ema_is_paired_with_its_raw_weights_episode_by_episode(tmp
                                                          "pooled": {"successes": 6, "episodes": 8, "rate": 0.75,
                                                                     "ci95": [0.4, 0.9]}}}}, "cpu")
     assert "| steps13500_ema | 0 | 6/8 | 2/8 | press_button 2 | 5 | 1 | 0.2188 |" in md
+
+
+def test_a_run_is_evaluated_with_its_raw_weights_too_only_when_it_keeps_an_ema(tmp_path, recorded):
+    for arm in ("steps13500", "steps13500_ema"):
+        (tmp_path / f"{arm}_s0.toml").write_text(demo_arms.toml_dump(
+            demo_arms.arm_config(arm, recorded, tmp_path / f"{arm}_s0", seed=0)))
+    assert demo_arms.evaluations(tmp_path / "steps13500_s0") == [(tmp_path / "steps13500_s0.eval", "auto")]
+    assert demo_arms.evaluations(tmp_path / "steps13500_ema_s0") == [(tmp_path / "steps13500_ema_s0.eval", "auto"),
+                                                                     (tmp_path / "steps13500_ema_s0.eval_raw", "raw")]
