@@ -51,6 +51,10 @@ ROWS = ("main", "ablation", "scaling", "pretrain", "joint", "joint_matched", "ze
 FEW = 5                                    # demos per task for the few-demo rows
 T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228]   # t quantiles, df 1..10
 NOISE_LEVELS = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)
+# the datasets each row trains or measures on: a run of some rows records, converts and embeds only theirs
+ROW_SOURCES = {"main": ("robot",), "ablation": ("robot",), "scaling": ("robot",), "zero_vision": ("robot",),
+               "pretrain": ("video", "robot_few"), "joint": ("robot", "arm", "human"),
+               "joint_matched": ("robot", "arm", "human"), "noise_mse": ("robot", "robot_few")}
 
 
 @functools.lru_cache(maxsize=None)   # a run is evaluated by several rows; its metrics are read once
@@ -94,10 +98,12 @@ class Repro:
         return [e for path, w in mix for e in ({"path": str(path), "weight": w},
                                                 *([{"path": str(path), "starts": self.starts, "weight": w}] if twin else []))]
 
-    def data(self) -> dict[str, Path]:
+    def data(self, rows: list[str]) -> dict[str, Path]:
+        """The embedded dataset of each source the rows use (ROW_SOURCES), recorded and embedded where missing."""
         s = self.sizes
         srcs = {**sources(s), "robot_few": Source("mcap", ROBOT, min(FEW, s.robot_episodes), 30_000),
                 "arm": Source("mcap", "dustbench_arm", s.robot_episodes, 40_000)}
+        srcs = {name: src for name, src in srcs.items() if any(name in ROW_SOURCES[r] for r in rows)}
         if self.collect:
             return {name: self.out / "data" / name for name in srcs}
         return prepare(self.out, s, srcs)
@@ -185,8 +191,9 @@ class Repro:
 
         A seed enters a table only with every entry of that table, so a table's rows share their seeds.
         """
-        data = self.data()
-        robot, few = self.entries((data["robot"], 1.0)), self.entries((data["robot_few"], 1.0))
+        data = self.data(rows)
+        robot = self.entries((data["robot"], 1.0)) if "robot" in data else []
+        few = self.entries((data["robot_few"], 1.0)) if "robot_few" in data else []
         res: dict = {r: {} for r in rows}
 
         def add(row: str, entries: dict) -> None:
@@ -196,7 +203,7 @@ class Repro:
             on_progress(res)
 
         for seed in self.seeds:
-            dust = self.train("dust-robot", seed, robot)
+            dust = self.train("dust-robot", seed, robot) if robot else None   # every row but pretrain's
             for row, others in (("main", ("groot_dit", "flare")), ("ablation", ("dit_decoupled", "mmdit_joint"))):
                 if row in rows:
                     add(row, {"dust": self.eval(dust, "default"),
@@ -217,7 +224,8 @@ class Repro:
                         self.eval(self.train("dust-few-pretrained", seed, few, init_from=pre and str(pre)), "default"),
                     "few demos alone": self.eval(self.train("dust-few", seed, few), "default")})
             # the robot is half of each batch
-            mix = self.entries((data["robot"], 2.0), (data["arm"], 1.0), (data["human"], 1.0))
+            mix = (self.entries((data["robot"], 2.0), (data["arm"], 1.0), (data["human"], 1.0))
+                   if "arm" in data else [])
             if "joint" in rows:
                 add("joint", {"robot alone": self.eval(dust, "default"),
                               "robot + arm + human": self.eval(self.train("dust-joint", seed, mix), "default")})

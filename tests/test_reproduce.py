@@ -59,3 +59,14 @@ def test_the_noise_claim_reads_the_error_per_level_and_the_report_prints_every_c
     assert text.count("| **") == len(reproduce.CLAIMS)
     assert "dust - groot_dit | 3 | +30.0 [" in text and "noise 1.0 - 0.0 | 3 | +0.0050" in text
     assert "zero vision steps - groot_dit (main) | 0 | - |" in text
+
+
+def test_a_run_of_some_rows_prepares_only_the_datasets_those_rows_use(tmp_path):
+    repro = reproduce.Repro(tmp_path, seeds=1, steps=None, episodes=1, workers=1, quick=True, collect=True)
+    assert set(repro.data(["main"])) == {"robot"}
+    assert set(repro.data(["main", "scaling"])) == {"robot"}
+    assert set(repro.data(["pretrain"])) == {"video", "robot_few"}
+    assert set(repro.data(["joint", "noise_mse"])) == {"robot", "arm", "human", "robot_few"}
+    assert set(reproduce.ROW_SOURCES) == set(reproduce.ROWS)   # every row says what it reads
+    # collecting with nothing finished: no row trains, and pretrain alone asks nothing of the robot's data
+    assert repro.run(["pretrain"]) == {"pretrain": {}}
