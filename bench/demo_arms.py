@@ -148,6 +148,11 @@ ARMS = {
                        "evaluated with them (DIAGNOSIS.md section 6: the privileged head's EMA weights 63% against "
                        "its raw 48%, paired p = 0.049; never measured on the patches recipe)",
                        lambda raw: {**raw, "steps": 13500, "ema": 0.999}),
+    "steps13500_shift0": ("`steps13500` without the random shift of the training frames (`frame_shift = 0`): at 13500 "
+                          "steps the picks' releases scatter 2-3 cm around the goal in x and y (three seeds' funnels), "
+                          "as far as the default 4-pixel shift moves a cube on the side camera (~2.8 cm); `shift0` "
+                          "was measured only at 4500 steps, where the picks were 0 with and without it",
+                          lambda raw: {**raw, "steps": 13500, "frame_shift": 0}),
     "steps18000": ("18000 steps (the cosine over them): four times the shipped config's (note 81: at 9000 the picks "
                    "reach their second decision, and the transport chunks still miss the demos' own by ~3 cm)",
                    lambda raw: {**raw, "steps": 18000}),
