@@ -68,5 +68,17 @@ def test_a_run_of_some_rows_prepares_only_the_datasets_those_rows_use(tmp_path):
     assert set(repro.data(["pretrain"])) == {"video", "robot_few"}
     assert set(repro.data(["joint", "noise_mse"])) == {"robot", "arm", "human", "robot_few"}
     assert set(reproduce.ROW_SOURCES) == set(reproduce.ROWS)   # every row says what it reads
-    # collecting with nothing finished: no row trains, and pretrain alone asks nothing of the robot's data
-    assert repro.run(["pretrain"]) == {"pretrain": {}}
+
+
+def test_pretrain_alone_records_and_trains_nothing_of_the_robots(tmp_path, monkeypatch):
+    prepared, trained = [], []
+    monkeypatch.setattr(reproduce, "prepare", lambda out, s, srcs: prepared.append(set(srcs)) or
+                        {name: out / "data" / name for name in srcs})
+    monkeypatch.setattr(reproduce.Repro, "train", lambda self, name, seed, data, **kw: trained.append(name) or None)
+    repro = reproduce.Repro(tmp_path, seeds=2, steps=None, episodes=1, workers=1, quick=True)
+    assert repro.run(["pretrain"]) == {"pretrain": {}}   # every run None: nothing enters the table
+    assert prepared == [{"video", "robot_few"}]
+    assert trained == ["pretrain-video", "dust-few-pretrained", "dust-few"] * 2   # per seed; no dust-robot
+    trained.clear()
+    repro.run(["main"])
+    assert trained[:3] == ["dust-robot", "groot_dit-robot", "flare-robot"]
