@@ -209,10 +209,12 @@ class Repro:
                     add(row, {"dust": self.eval(dust, "default"),
                               **{m: self.eval(self.train(f"{m}-robot", seed, robot, model=m), "default")
                                  for m in others}})
-            if "scaling" in rows:
+            if "scaling" in rows:   # at N_o = 4 both are the default setting (N_A = 4, q = 1): evaluated once
                 add("scaling", {name: value for n_o in (4, 16, 32) for name, value in (
-                    (f"async N_A=4 N_o={n_o}", self.eval(dust, f"async-{n_o}", n_a=4, q=n_o // 4)),
-                    (f"sync N_A=N_o={n_o}", self.eval(dust, f"sync-{n_o}", n_a=n_o, q=1)))})
+                    (f"async N_A=4 N_o={n_o}", self.eval(dust, "default" if n_o == 4 else f"async-{n_o}",
+                                                         n_a=4, q=n_o // 4)),
+                    (f"sync N_A=N_o={n_o}", self.eval(dust, "default" if n_o == 4 else f"sync-{n_o}",
+                                                      n_a=n_o, q=1)))})
             if "zero_vision" in rows:
                 add("zero_vision", {"default (4 vision steps)": self.eval(dust, "default"),
                                     "zero vision steps": self.eval(dust, "zero-vision", zero_vision=True)})

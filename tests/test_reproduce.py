@@ -82,3 +82,18 @@ def test_pretrain_alone_records_and_trains_nothing_of_the_robots(tmp_path, monke
     trained.clear()
     repro.run(["main"])
     assert trained[:3] == ["dust-robot", "groot_dit-robot", "flare-robot"]
+
+
+def test_the_scaling_row_evaluates_each_distinct_setting_once(tmp_path, monkeypatch):
+    evals = []
+    monkeypatch.setattr(reproduce, "prepare", lambda out, s, srcs: {name: out / "data" / name for name in srcs})
+    monkeypatch.setattr(reproduce.Repro, "train", lambda self, name, seed, data, **kw: tmp_path / f"{name}-s{seed}")
+    monkeypatch.setattr(reproduce.Repro, "eval", lambda self, run, tag, n_a=4, q=1, zero_vision=False:
+                        evals.append((tag, n_a, q, zero_vision)) or {"overall": 0.5})
+    res = reproduce.Repro(tmp_path, seeds=1, steps=None, episodes=1, workers=1, quick=True).run(["scaling", "zero_vision"])
+    settings = {}
+    for tag, *setting in evals:   # one tag, one setting: a tag read twice is the same evaluation
+        assert settings.setdefault(tag, setting) == setting
+    assert settings == {"default": [4, 1, False], "async-16": [4, 4, False], "sync-16": [16, 1, False],
+                        "async-32": [4, 8, False], "sync-32": [32, 1, False], "zero-vision": [4, 1, True]}
+    assert len(res["scaling"]) == 6 and res["zero_vision"]["zero vision steps"][0]["seed"] == 0
