@@ -10,7 +10,7 @@ from dustdata.convert.mcap import McapLog
 from dustdata.embodiment import Embodiment
 from dustdata.shards.manifest import load_manifest
 from dustdata.shards.reader import Dataset
-from dustdata.sim.dustbench import CAMERAS, CATEGORIES, EMBODIMENTS, TASKS, cli, make_env, make_expert, record
+from dustdata.sim.dustbench import CAMERAS, CATEGORIES, EMBODIMENTS, TASKS, cli, experts, make_env, make_expert, record
 from dustdata.sim.dustbench.tasks import put_free, set_joint_q
 
 CART, ARM = "dustbench_cartesian", "dustbench_arm"
@@ -202,6 +202,31 @@ def test_disturbances_push_the_robot_off_the_path_and_leave_the_experts_commands
         make_expert(env, record.NOISE, 4, -0.01)
 
 
+def test_calm_grip_keeps_new_kicks_off_the_grippers_changes_and_draws_the_same_kicks_elsewhere():
+    env = make_env("stack_cube", CART, seed=1)
+
+    def run(calm):
+        obs = env.reset(render=False)
+        expert = make_expert(env, record.NOISE, 1, 0.02, calm_grip=calm)
+        offsets, gripping, done, info = [], [], False, {}
+        while not done:
+            expert.act(obs)
+            offsets.append(expert.offset.copy())
+            gripping.append(expert.gripping)
+            obs, done, info = env.step(expert.executed, render=False)
+        return np.array(offsets), np.array(gripping), info["success"]
+
+    plain, plain_grip, _ = run(False)
+    calm, grip, ok = run(True)
+    assert ok and grip.sum() >= 5   # the grasp's 4 steps and the release's first (success ends the episode)
+    kicked = lambda off: np.flatnonzero(np.linalg.norm(off[1:] - experts.DISTURB_DECAY * off[:-1], axis=1) > 1e-12) + 1
+    assert kicked(calm).size and not grip[kicked(calm)].any()   # kicks, none while the gripper acts
+    assert plain_grip[kicked(plain)].sum() == 2                 # where the plain run has two
+    assert set(kicked(calm)) == set(kicked(plain)) - set(np.flatnonzero(plain_grip))   # the same steps otherwise
+    first = int(np.argmax(grip))   # until the first grip the two runs are one: the stream draws the same kicks
+    np.testing.assert_array_equal(calm[:first], plain[:first])
+
+
 def test_a_disturbed_recording_logs_the_experts_commands_and_the_robots_states(tmp_path, capsys):
     demos = tmp_path / "demos"
     assert cli.main(["record", "--out", str(demos), "--kind", "mcap", "--tasks", "press_button", "--episodes", "1",
@@ -209,6 +234,7 @@ def test_a_disturbed_recording_logs_the_experts_commands_and_the_robots_states(t
     assert json.loads(capsys.readouterr().out)["written"] == 1
     mcap = demos / "press_button_00006.mcap"
     assert McapLog(mcap).metadata()["episode.disturb"] == "0.02"
+    assert McapLog(mcap).metadata()["episode.calm_grip"] == "false"
     demo = record.rollout(make_env("press_button", CART, 6), record.NOISE, record.TAIL, lambda k, a: None, 0.02)
     plain = record.rollout(make_env("press_button", CART, 6), record.NOISE, record.TAIL, lambda k, a: None)
     assert not np.allclose(demo.states[:len(plain.states)][:, :3], plain.states[:len(demo.states)][:, :3], atol=1e-3)
@@ -218,7 +244,8 @@ def test_a_disturbed_recording_logs_the_experts_commands_and_the_robots_states(t
     np.testing.assert_allclose([s["state"] for s in samples], demo.states, atol=1e-6)
     np.testing.assert_allclose([s["action"][0] for s in samples], demo.actions, atol=1e-6)
     for argv, says in ((["--kind", "video", "--disturb", "0.02"], "only with --kind mcap"),
-                       (["--kind", "mcap", "--disturb", "-1"], "--disturb must be >= 0")):
+                       (["--kind", "mcap", "--disturb", "-1"], "--disturb must be >= 0"),
+                       (["--kind", "mcap", "--calm-grip"], "--calm-grip only with --disturb")):
         with pytest.raises(SystemExit):
             cli.main(["record", "--out", str(tmp_path / "x"), *argv])
         assert says in capsys.readouterr().err

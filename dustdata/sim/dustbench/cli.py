@@ -40,11 +40,12 @@ def target(out: Path, kind: str, task: str, seed: int) -> Path:
 
 def record_one(job: tuple) -> dict:
     """One demonstration (runs in a worker); the file is removed again if the expert failed."""
-    out, kind, task, embodiment, seed, noise, image_size, disturb = job
+    out, kind, task, embodiment, seed, noise, image_size, disturb, calm_grip = job
     path = target(Path(out), kind, task, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     if kind == "mcap":
-        demo = record.record_demo_mcap(path, task, embodiment, seed, noise, image_size, disturb=disturb)
+        demo = record.record_demo_mcap(path, task, embodiment, seed, noise, image_size, disturb=disturb,
+                                       calm_grip=calm_grip)
     elif kind == "video":
         demo = record.record_video(path, task, embodiment, seed, noise, image_size)
     else:
@@ -93,6 +94,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--disturb", type=float, default=0.0, metavar="M",
                    help="mcap: push the robot off the expert's path by kicks of std M metres while the logs keep "
                    "the expert's commands (DART-style recoveries; default 0: none)")
+    r.add_argument("--calm-grip", action="store_true",
+                   help="with --disturb: no new kick while the gripper closes or opens, so that the grasps and "
+                   "releases are the expert's own and only the moves between them show recoveries")
     r.add_argument("--image-size", type=int, default=96, help="camera images are N x N (default %(default)s)")
     r.add_argument("--workers", type=int, default=1)
     v = sub.add_parser("privileged", help="the dataset again, with each sample's ground-truth scene tokens",
@@ -118,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--episodes and --workers must be >= 1")
     if args.disturb < 0 or (args.disturb > 0 and args.kind != "mcap"):
         p.error(f"--disturb must be >= 0, and only with --kind mcap (a log with commands), got {args.disturb}")
+    if args.calm_grip and not args.disturb > 0:
+        p.error("--calm-grip only with --disturb M > 0 (it keeps the kicks off the gripper's changes)")
     if args.image_size < 16 or args.image_size % 2:
         p.error(f"--image-size must be even and >= 16 (video encoders want even sizes), got {args.image_size}")
     config = CONFIGS / f"{args.embodiment}.yaml"
@@ -125,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.kind == "mcap" and topic_map.is_file() and topic_map.read_text() != config.read_text():
         p.error(f"{topic_map}: {args.out} holds recordings of another embodiment; use another --out")
     args.out.mkdir(parents=True, exist_ok=True)
-    jobs = [(str(args.out), args.kind, task, args.embodiment, args.seed + i, args.noise, args.image_size, args.disturb)
+    jobs = [(str(args.out), args.kind, task, args.embodiment, args.seed + i, args.noise, args.image_size, args.disturb,
+             args.calm_grip)
             for task in args.tasks for i in range(args.episodes)]
     if args.workers == 1:
         results = [record_one(j) for j in jobs]

@@ -17,7 +17,9 @@ y (half that in z) and otherwise decays by DISTURB_DECAY. The TCP then wanders u
 expert's path, and the action recorded is still the expert's own, toward where the task is, from a
 state it did not choose: what a policy that drifted must do. The expert, closed-loop, plans from
 wherever the TCP is. The disturbances draw from their own stream: the plan's noise is the same with
-or without them.
+or without them. With `calm_grip` no new kick lands while the gripper closes or opens (the plan's grip
+waits; the kicks already given decay as before), so the grasps and releases are the expert's own while
+the approach and the transport still show recoveries; the stream draws the same numbers either way.
 """
 from __future__ import annotations
 
@@ -37,12 +39,13 @@ DISTURB_DECAY = 0.7 # what is left of the disturbance one control step later
 
 
 class Expert:
-    def __init__(self, env, noise: float = 0.003, seed: int = 0, disturb: float = 0.0):
+    def __init__(self, env, noise: float = 0.003, seed: int = 0, disturb: float = 0.0, calm_grip: bool = False):
         if noise < 0:
             raise ValueError(f"noise must be >= 0, got {noise}")
         if disturb < 0:
             raise ValueError(f"disturb must be >= 0, got {disturb}")
-        self.env, self.noise, self.disturb = env, noise, disturb
+        self.env, self.noise, self.disturb, self.calm_grip = env, noise, disturb, calm_grip
+        self.gripping = False      # in a grip wait: the gripper closing or opening
         self.rng = np.random.default_rng([seed, zlib.crc32(env.task.encode()), 1])
         self._kicks = np.random.default_rng([seed, zlib.crc32(env.task.encode()), 2])
         self.offset = np.zeros(3)  # the disturbance of the executed TCP target, m
@@ -62,7 +65,9 @@ class Expert:
         if self.disturb > 0:
             self.offset *= DISTURB_DECAY
             if self._kicks.random() < DISTURB_P:
-                self.offset += self._kicks.normal(0.0, self.disturb, 3) * [1.0, 1.0, 0.5]
+                kick = self._kicks.normal(0.0, self.disturb, 3) * [1.0, 1.0, 0.5]
+                if not (self.calm_grip and self.gripping):
+                    self.offset += kick
             self.executed = self.env.robot.action(noisy + self.offset, self.yaw_cmd, self.close)
         return action
 
@@ -92,8 +97,9 @@ class Expert:
             yield
 
     def grip(self, close: bool, steps: int = 4):
-        self.close = close
+        self.close, self.gripping = close, True
         yield from self.wait(steps)
+        self.gripping = False
 
     def above(self, xy, z: float = SAFE_Z):
         return lambda: np.array([*np.asarray(xy() if callable(xy) else xy)[:2], z])
@@ -242,5 +248,5 @@ PLANS = {"pick_place_bowl": pick_place_bowl, "stack_cube": stack_cube, "open_dra
          "close_drawer": close_drawer, "push_zone": push_zone, "press_button": press_button}
 
 
-def make_expert(env, noise: float = 0.003, seed: int = 0, disturb: float = 0.0) -> Expert:
-    return Expert(env, noise, seed, disturb)
+def make_expert(env, noise: float = 0.003, seed: int = 0, disturb: float = 0.0, calm_grip: bool = False) -> Expert:
+    return Expert(env, noise, seed, disturb, calm_grip)

@@ -9,8 +9,9 @@ record_demo_mcap   a ROS 2 MCAP (mcap_ros2's CDR writer), converted by `dustdata
                      /command/joints     sensor_msgs/JointState, the commanded joint targets, 10 Hz
                      /gripper/command    std_msgs/Float64 1 close / 0 open, 10 Hz
                    and the metadata record "episode" {instruction, task, embodiment, seed, noise, disturb,
-                   success}. With disturb > 0 the robot is pushed off the expert's path (DART) and the
-                   command topics still log the expert's commands.
+                   calm_grip, success}. With disturb > 0 the robot is pushed off the expert's path (DART)
+                   and the command topics still log the expert's commands; with calm_grip no new push
+                   lands while the gripper closes or opens.
 record_video       the side camera as an MP4 at 30 Hz (cv2.VideoWriter), for `dustdata convert video`
                    with an instructions CSV (the CLI writes one).
 record_hand_egodex an EgoDex-style HDF5 + MP4 pair (30 Hz, the "ego" camera) of the simulated hand
@@ -68,11 +69,12 @@ def physics_ns(env: DustBenchEnv, k: int) -> int:
     return START_NS + (k * 10**9 + per_s // 2) // per_s
 
 
-def rollout(env: DustBenchEnv, noise: float, tail: int, on_physics, disturb: float = 0.0) -> Demo:
+def rollout(env: DustBenchEnv, noise: float, tail: int, on_physics, disturb: float = 0.0,
+            calm_grip: bool = False) -> Demo:
     """Run the expert from reset; on_physics(k, action) before every physics step k of the episode, with the
     expert's action (the one recorded); with `disturb` the robot executes the expert's disturbed one (DART)."""
     obs = env.reset(render=False)
-    expert = make_expert(env, noise, env.seed, disturb)
+    expert = make_expert(env, noise, env.seed, disturb, calm_grip)
     states, actions, stop = [], [], env.horizon
     while env.t < stop:
         action = expert.act(obs)
@@ -118,10 +120,11 @@ def _image(ns: int, frame_id: str, rgb: np.ndarray) -> dict:
 
 
 def record_demo_mcap(path, task: str, embodiment: str, seed: int, noise: float = NOISE, image_size: int = 96,
-                     tail: int = TAIL, disturb: float = 0.0) -> Demo:
+                     tail: int = TAIL, disturb: float = 0.0, calm_grip: bool = False) -> Demo:
     """Run the expert and write its demonstration to `path` as a ROS 2 MCAP (see the module docstring). With
     `disturb` (m) the robot is pushed off the expert's path as it acts (experts.py, DART) while /command/joints
-    and /gripper/command log what the expert commanded: a teleop rig logging its operator under disturbances."""
+    and /gripper/command log what the expert commanded: a teleop rig logging its operator under disturbances;
+    `calm_grip` keeps new pushes off the gripper's closing and opening."""
     from mcap_ros2.writer import Writer
 
     path = Path(path)
@@ -157,10 +160,10 @@ def record_demo_mcap(path, task: str, embodiment: str, seed: int, noise: float =
                     put(SIDE, ns, _image(ns, "cam_side_optical_frame", env.render("side")))
                     put(WRIST, ns, _image(ns, "cam_wrist_optical_frame", env.render("wrist")))
 
-            demo = rollout(env, noise, tail, on_physics, disturb)
+            demo = rollout(env, noise, tail, on_physics, disturb, calm_grip)
             w.add_metadata("episode", {"instruction": demo.instruction, "task": task, "embodiment": embodiment,
                                        "seed": str(seed), "noise": str(noise), "disturb": str(disturb),
-                                       "success": str(demo.success).lower()})
+                                       "calm_grip": str(calm_grip).lower(), "success": str(demo.success).lower()})
             w.finish()
         os.replace(tmp, path)
     finally:
