@@ -8,8 +8,9 @@ for every row. Where the base draws an entry's first steps again (a `starts` ent
 with actions gets its own twin at the same weight. `--base bench/configs/joint_v1.toml` trains the recipe of the
 reproduction before 2026-12-22. Each row is trained with --seeds seeds; success rates are the mean over seeds
 with a 95% t-interval. Resumable: a finished run or evaluation is skipped, so the tables accumulate over several
-invocations, and REPRODUCTION.md is rewritten after every row of every seed with what has finished; `--report-only`
-gathers every finished run under OUT without training or evaluating anything.
+invocations, and REPRODUCTION.md is rewritten after every row of every seed with what has finished of every row
+under OUT (the rows not asked for too, as they stand); `--report-only` gathers every finished run under OUT without
+training or evaluating anything.
 
 The report opens with the paper's claims (CLAIMS below): each a difference between two rows that the paper says is
 positive, paired by training seed, with its 95% t-interval and a verdict: reproduced (every interval of the claim
@@ -382,7 +383,7 @@ def markdown(res: dict, meta: dict) -> str:
     return "\n".join(lines)
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=None,
                    help="runs and data (default out/reproduce-<the base's name>; `--out out/demo` reuses the demo's "
@@ -400,7 +401,7 @@ def main() -> int:
     p.add_argument("--report-only", action="store_true",
                    help="collect the finished runs and evaluations under OUT (training or evaluating nothing) "
                         "and rewrite OUT/results.json and the report")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     rows = args.rows.split(",")
     unknown = [r for r in rows if r not in ROWS]
     if unknown:
@@ -413,7 +414,14 @@ def main() -> int:
             else str(args.base), "episodes": args.episodes,
             "tasks": len((QUICK if args.quick else FULL).tasks)}
 
+    others = [r for r in ROWS if r not in rows]
+
     def write(res: dict) -> None:
+        # the report is of all of OUT: the rows this invocation does not run enter with what has finished of them
+        # (gathered again at every write, so an invocation running other rows beside this one is counted too)
+        if others:
+            res = {**Repro(args.out, args.seeds, args.steps, args.episodes, args.workers, args.quick, True,
+                           args.base).run(others), **res}
         args.report.write_text(markdown(res, meta))
         (args.out / "results.json").write_text(json.dumps(res, indent=1))
         print(f"\nwrote {args.report}", flush=True)

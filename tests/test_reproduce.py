@@ -97,3 +97,20 @@ def test_the_scaling_row_evaluates_each_distinct_setting_once(tmp_path, monkeypa
     assert settings == {"default": [4, 1, False], "async-16": [4, 4, False], "sync-16": [16, 1, False],
                         "async-32": [4, 8, False], "sync-32": [32, 1, False], "zero-vision": [4, 1, True]}
     assert len(res["scaling"]) == 6 and res["zero_vision"]["zero vision steps"][0]["seed"] == 0
+
+
+def test_a_run_of_some_rows_reports_the_finished_results_of_the_others_too(tmp_path, monkeypatch):
+    def run(self, rows_asked, on_progress=lambda res: None):
+        if self.collect:   # what OUT holds of the rows not asked for: main's, finished by another invocation
+            return {r: (rows([0.6, 0.5, 0.7], [0.4, 0.3, 0.5], [0.3, 0.3, 0.4])["main"] if r == "main" else {})
+                    for r in rows_asked}
+        res = {"scaling": {"async N_A=4 N_o=4": [ev(0.5, 0)]}}
+        on_progress(res)
+        return res
+
+    monkeypatch.setattr(reproduce.Repro, "run", run)
+    report = tmp_path / "R.md"
+    assert reproduce.main(["--out", str(tmp_path), "--rows", "scaling", "--quick", "--report", str(report)]) == 0
+    text = report.read_text()
+    assert "## 1. DUST vs GR00T-style DiT" in text and "## 3. Test-time scaling" in text
+    assert "dust - groot_dit | 3 | +20.0 [" in text   # claim 1 from the collected main row
