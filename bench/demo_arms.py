@@ -153,6 +153,11 @@ ARMS = {
                           "as far as the default 4-pixel shift moves a cube on the side camera (~2.8 cm); `shift0` "
                           "was measured only at 4500 steps, where the picks were 0 with and without it",
                           lambda raw: {**raw, "steps": 13500, "frame_shift": 0}),
+    "steps13500_pool12": ("`steps13500` with each cell read at 12 x 12 pixels instead of 6 x 6 (`patch_pool = 12`: the "
+                          "frame at 48 x 48, the same 16 tokens per camera): at 13500 steps the picks head for the named "
+                          "cube but close 2.5-5 cm from it in x and y (note 86's funnels), where the side camera's "
+                          "24 x 24 frame shows a cube ~1.5 pixels wide; `pool12` was measured only at 4500 steps, "
+                          "where the picks failed at the choice", lambda raw: {**raw, "steps": 13500, "patch_pool": 12}),
     "steps18000": ("18000 steps (the cosine over them): four times the shipped config's (note 81: at 9000 the picks "
                    "reach their second decision, and the transport chunks still miss the demos' own by ~3 cm)",
                    lambda raw: {**raw, "steps": 18000}),
