@@ -45,6 +45,8 @@ class TrainConfig:
     max_action_dim: int = 0
     vision_grid: int = 4
     action_frame: str = "absolute"                 # "relative": chunk rows minus the state s_t (paired dims)
+    action_norm: str = "spec"                      # the continuous action dims' normalization: "spec" (the
+                                                   # embodiment schema's, e.g. min_max), min_max, q99 or mean_std
     action_trim_end: int = 0                       # mask the actions of each episode's last n control steps out of
                                                    # the chunks: a recording's tail after the task is done (0: none)
     max_text_tokens: int = 16
@@ -123,6 +125,8 @@ class TrainConfig:
                   (0 <= self.warmup < 1, f"warmup is a fraction of the steps in [0, 1), got {self.warmup}"),
                   (self.action_frame in ("absolute", "relative"),
                    f"action_frame must be 'absolute' or 'relative', got {self.action_frame!r}"),
+                  (self.action_norm in ("spec", "min_max", "q99", "mean_std"),
+                   f"action_norm must be one of spec, min_max, q99, mean_std, got {self.action_norm!r}"),
                   (0 <= self.instruction_dropout < 1,
                    f"instruction_dropout is a fraction of the samples in [0, 1), got {self.instruction_dropout}"),
                   (self.start_weight >= 0 and self.start_steps >= 1,

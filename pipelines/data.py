@@ -158,6 +158,7 @@ class MixtureSpec:
     shift: int = 0                                # learned frame encoder: random shift augmentation (pixels)
     trim_end: int = 0                             # the actions of each episode's last trim_end control steps are
                                                   # masked out of every chunk (a recording's tail after the task)
+    action_norm: str = "spec"                     # the continuous action dims' mode (normalize.ACTION_NORMS)
 
     @classmethod
     def from_config(cls, entries: list[dict], *, k: int | None = None, vision_grid: int = EMBEDDED_GRID,
@@ -165,7 +166,7 @@ class MixtureSpec:
                     vision: str | None = None, max_state_dim: int = 0, max_action_dim: int = 0,
                     vlm: str | None = None, vlm_layer: int | None = None, trust_remote_code: bool = False,
                     action_frame: str = "absolute", pixels: tuple[int, int] | None = None,
-                    shift: int = 0, trim_end: int = 0) -> "MixtureSpec":
+                    shift: int = 0, trim_end: int = 0, action_norm: str = "spec") -> "MixtureSpec":
         """entries: [{"path": dir or [dirs], "weight": w (default 1), "shards": [urls] (optional),
         "subset": [shard indices] (optional), "starts": n (optional), "actions": false (optional)}, ...].
 
@@ -238,9 +239,9 @@ class MixtureSpec:
         if condition in VLM_CONDITIONS:
             record, layout = _vlm_layout(datasets, condition, cameras, d_v, d_t, vision_grid, max_text_tokens, vlm,
                                          vlm_layer, trust_remote_code)
-            normalizer = _normalizer(datasets, embodiments, action_frame)
+            normalizer = _normalizer(datasets, embodiments, action_frame, action_norm)
             return cls(sources, k, *dims, layout, normalizer, condition, vision, embedder, record,
-                       trim_end=trim_end)
+                       trim_end=trim_end, action_norm=action_norm)
         have = list(dict.fromkeys(c for d in datasets for c in d.cameras))
         scene = None
         if condition == "privileged":   # the scene tokens are the whole condition: no camera enters it
@@ -260,9 +261,9 @@ class MixtureSpec:
                                      pixels=None if pixels is None else tuple(pixels))
         except ValueError as exc:
             raise LoaderError(str(exc)) from None
-        normalizer = _normalizer(datasets, embodiments, action_frame)
+        normalizer = _normalizer(datasets, embodiments, action_frame, action_norm)
         return cls(sources, k, *dims, layout, normalizer, condition, vision, embedder, shift=int(shift),
-                   trim_end=trim_end)
+                   trim_end=trim_end, action_norm=action_norm)
 
     @property
     def samples(self) -> int:
@@ -290,6 +291,8 @@ class MixtureSpec:
         if any(self.normalizer.relative(n) for n in self.normalizer.embodiments
                if self.normalizer.embodiments[n].get("action")):
             desc["action_frame"] = "relative"   # only then, as for the VLM below
+        if self.action_norm != "spec":   # only then, so that the fingerprints of the schema's modes stay what they were
+            desc["action_norm"] = self.action_norm
         if self.shift:
             desc["frame_shift"] = self.shift
         if self.trim_end:
@@ -506,8 +509,8 @@ def _embodiments(datasets: list[_Dataset]) -> dict[str, Embodiment]:
     return {name: Embodiment(spec) for name, (_, spec) in seen.items()}
 
 
-def _normalizer(datasets: list[_Dataset], embodiments: dict[str, Embodiment], action_frame: str = "absolute"
-                ) -> Normalizer:
+def _normalizer(datasets: list[_Dataset], embodiments: dict[str, Embodiment], action_frame: str = "absolute",
+                action_norm: str = "spec") -> Normalizer:
     """From each dataset's stats.json, joined per embodiment over the datasets that hold it."""
     found: dict[str, list[dict]] = {}
     for d in datasets:
@@ -538,7 +541,8 @@ def _normalizer(datasets: list[_Dataset], embodiments: dict[str, Embodiment], ac
             if embodiments[n].dim_names("action"):
                 joined[n]["action_relative"] = combine([e["action_relative"] for e in entries])
     try:
-        return Normalizer.from_stats(embodiments, {n: joined.get(n, {}) for n in embodiments}, action_frame)
+        return Normalizer.from_stats(embodiments, {n: joined.get(n, {}) for n in embodiments}, action_frame,
+                                     action_norm)
     except ValueError as exc:
         raise LoaderError(str(exc)) from None
 

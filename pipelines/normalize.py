@@ -9,6 +9,9 @@ import numpy as np
 from dustdata.embodiment import Embodiment
 
 ACTION_FRAMES = ("absolute", "relative")   # the relative frame: chunk rows minus the state they start from
+# how a run maps its continuous action dims: "spec" as the embodiment's schema says (per field), or one mode for all
+# of them (a binary or unnormalized dim keeps its own)
+ACTION_NORMS = ("spec", "min_max", "q99", "mean_std")
 
 
 def _affine(mode: str, s: dict, i: int) -> tuple[float, float]:
@@ -53,19 +56,25 @@ class Normalizer:
         self._by = {**embodiments, **{e["id"]: e for e in embodiments.values()}}
 
     @classmethod
-    def from_stats(cls, specs: dict[str, Embodiment], stats: dict[str, dict], action_frame: str = "absolute"
-                   ) -> "Normalizer":
+    def from_stats(cls, specs: dict[str, Embodiment], stats: dict[str, dict], action_frame: str = "absolute",
+                   action_norm: str = "spec") -> "Normalizer":
         """specs: name -> Embodiment; stats: name -> {"state": summary, "action": summary, "action_relative":
         summary} (dustdata.stats). action_frame "relative": every chunk row of an action dim paired with a
         state dim (Embodiment.relative_index) is taken relative to the sample's state s_t first, and
-        normalized by the statistics of those differences."""
+        normalized by the statistics of those differences. action_norm other than "spec": that mode for every
+        continuous action dim (binary and "none" dims keep theirs), e.g. mean_std for chunk offsets whose
+        min and max are a few large moves' (min_max then squeezes the small ones near a grasp together)."""
         if action_frame not in ACTION_FRAMES:
             raise ValueError(f"action_frame must be one of {', '.join(ACTION_FRAMES)}, got {action_frame!r}")
+        if action_norm not in ACTION_NORMS:
+            raise ValueError(f"action_norm must be one of {', '.join(ACTION_NORMS)}, got {action_norm!r}")
         out = {}
         for name, emb in specs.items():
             entry = {"id": emb.id}
             for which in ("state", "action"):
                 modes = emb.norm_modes(which)
+                if which == "action" and action_norm != "spec":
+                    modes = [m if m in ("binary", "none") else action_norm for m in modes]
                 source = stats[name].get(which) if modes else None
                 if which == "action" and modes and action_frame == "relative":
                     source = stats[name].get("action_relative")

@@ -69,7 +69,8 @@ def mixture_spec(cfg: TrainConfig, data: list[dict] | None = None) -> MixtureSpe
                                    vlm=cfg.vlm or None, vlm_layer=cfg.vlm_layer or None,
                                    trust_remote_code=cfg.trust_remote_code, action_frame=cfg.action_frame,
                                    pixels=(cfg.frame_size, cfg.frame_rows) if cfg.frame_rows else None,
-                                   shift=cfg.frame_shift if cfg.frame_rows else 0, trim_end=cfg.action_trim_end)
+                                   shift=cfg.frame_shift if cfg.frame_rows else 0, trim_end=cfg.action_trim_end,
+                                   action_norm=cfg.action_norm)
 
 
 def data_paths(cfg: TrainConfig) -> list[str]:

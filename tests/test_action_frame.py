@@ -107,3 +107,49 @@ def test_a_dataset_without_relative_statistics_is_refused(data, tmp_path):
         MixtureSpec.from_config([{"path": str(old)}], action_frame="relative")
     with pytest.raises(Exception, match="action_frame must be"):
         load(base={"out": "x", "action_frame": "delta", "data": [{"path": str(old)}]})
+
+
+def test_action_norm_maps_every_continuous_action_dim_one_way_and_keeps_the_gripper_binary(data, tmp_path):
+    emb = Embodiment.resolve(FRANKA)
+    st = json.loads((data / "stats.json").read_text())["embodiments"]
+    rel = st[FRANKA]["action_relative"]
+    spec = Normalizer.from_stats({FRANKA: emb}, st, "relative")
+    z = Normalizer.from_dict(Normalizer.from_stats({FRANKA: emb}, st, "relative", "mean_std").to_dict())
+    assert spec.embodiments[FRANKA]["action"]["norm"] == ["min_max"] * 7 + ["binary"]
+    assert z.embodiments[FRANKA]["action"]["norm"] == ["mean_std"] * 7 + ["binary"]
+    assert z.embodiments[FRANKA]["state"] == spec.embodiments[FRANKA]["state"]   # the state keeps the schema's
+    rng = np.random.default_rng(1)
+    state = rng.uniform(-1, 1, (6, 8)).astype(np.float32)
+    chunk = state[:, None, :] + rng.normal(0, 0.05, (6, 16, 8)).astype(np.float32)
+    chunk[..., 7] = rng.integers(0, 2, (6, 16))
+    _, n = z.normalize(FRANKA, state, chunk)
+    want = (chunk[..., :7] - state[:, None, :7] - np.float32(rel["mean"][:7])) / np.float32(rel["std"][:7])
+    np.testing.assert_allclose(n[..., :7], want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(n[..., 7], 2 * chunk[..., 7] - 1)
+    np.testing.assert_allclose(z.denormalize_action(FRANKA, n, state), chunk, atol=1e-5)
+    q = Normalizer.from_stats({FRANKA: emb}, st, "relative", "q99")
+    _, nq = q.normalize(FRANKA, state, chunk + np.float32(10) * (np.arange(8) < 7))   # far outside q01..q99: clipped
+    assert np.abs(nq).max() == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="action_norm must be one of"):
+        Normalizer.from_stats({FRANKA: emb}, st, "relative", "zscore")
+
+    # a run trained with it stores the map, and its policy acts in the robot's units through it
+    a = MixtureSpec.from_config([{"path": str(data)}], action_frame="relative", action_norm="mean_std")
+    b = MixtureSpec.from_config([{"path": str(data)}], action_frame="relative")
+    assert a.fingerprint != b.fingerprint
+    assert b.fingerprint == MixtureSpec.from_config([{"path": str(data)}], action_frame="relative",
+                                                    action_norm="spec").fingerprint
+    cfg = load(base={"out": str(tmp_path / "run"), "preset": "tiny", "steps": 2, "batch_size": 4, "num_workers": 0,
+                     "action_frame": "relative", "action_norm": "mean_std", "data": [{"path": str(data)}]})
+    Trainer(cfg).fit()
+    policy = Policy.load(tmp_path / "run")
+    assert policy.normalizer.embodiments[FRANKA]["action"]["norm"] == ["mean_std"] * 7 + ["binary"]
+    zeros = torch.zeros(1, policy.chunk, policy.cfg.action_dim)
+    policy.model.sample = lambda batch, **kw: {"action": zeros.expand(len(batch["cond"]), -1, -1), "nfe": 0}
+    images = {cam: np.full((48, 64, 3), 90, np.uint8) for cam in policy.cameras}
+    s = np.full(8, 0.3, np.float32)
+    # a zero sample is the mean offset from the state
+    got = policy.act(images, s, "x")[:, :7]
+    np.testing.assert_allclose(got, np.broadcast_to(0.3 + np.asarray(rel["mean"][:7]), got.shape), atol=1e-5)
+    with pytest.raises(Exception, match="action_norm must be one of"):
+        load(base={"out": "x", "action_norm": "zscore", "data": [{"path": str(data)}]})
