@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from dust_model import MODELS, PRESETS, DustConfig
+from pipelines.normalize import ACTION_NORMS
 
 STAGES = ("pretrain", "finetune")
 ARCH_KEYS = ("width", "heads", "mmdit_layers", "dit_layers", "ff_mult", "hidden", "cond_layers", "cond_width",
@@ -125,8 +126,8 @@ class TrainConfig:
                   (0 <= self.warmup < 1, f"warmup is a fraction of the steps in [0, 1), got {self.warmup}"),
                   (self.action_frame in ("absolute", "relative"),
                    f"action_frame must be 'absolute' or 'relative', got {self.action_frame!r}"),
-                  (self.action_norm in ("spec", "min_max", "q99", "mean_std"),
-                   f"action_norm must be one of spec, min_max, q99, mean_std, got {self.action_norm!r}"),
+                  (self.action_norm in ACTION_NORMS,
+                   f"action_norm must be one of {', '.join(ACTION_NORMS)}, got {self.action_norm!r}"),
                   (0 <= self.instruction_dropout < 1,
                    f"instruction_dropout is a fraction of the samples in [0, 1), got {self.instruction_dropout}"),
                   (self.start_weight >= 0 and self.start_steps >= 1,
