@@ -159,7 +159,7 @@ ARMS = {
                           "24 x 24 frame shows a cube ~1.5 pixels wide; `pool12` was measured only at 4500 steps, "
                           "where the picks failed at the choice", lambda raw: {**raw, "steps": 13500, "patch_pool": 12}),
     "steps13500_meanstd": ("`steps13500` with the action offsets normalized to unit std (`action_norm = \"mean_std\"`) "
-                           "instead of the schema's min_max: the relative chunks' x and y span -21..+24 cm, so min_max "
+                           "instead of the schema's min_max: the relative chunks' x offsets span -21..+23 cm, so min_max "
                            "makes a 1 cm miss 0.045 of the range and the gripper's flip 2, and the picks' open-loop "
                            "error is mostly the gripper while they close 2.5-5 cm off the cube (note 86)",
                            lambda raw: {**raw, "steps": 13500, "action_norm": "mean_std"}),
