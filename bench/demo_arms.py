@@ -158,6 +158,11 @@ ARMS = {
                           "cube but close 2.5-5 cm from it in x and y (note 86's funnels), where the side camera's "
                           "24 x 24 frame shows a cube ~1.5 pixels wide; `pool12` was measured only at 4500 steps, "
                           "where the picks failed at the choice", lambda raw: {**raw, "steps": 13500, "patch_pool": 12}),
+    "steps13500_pool24": ("`steps13500` with each cell read at its full 24 x 24 pixels (`patch_pool = 24`: the 96 x 96 "
+                          "frame unpooled, the same 16 tokens per camera): the side camera sees ~0.68 m over its 96 "
+                          "rows, ~2.8 cm a pixel at 24 x 24 and ~0.7 cm at 96, where a stack's tolerance is 2 cm and "
+                          "the picks close 2.5-5 cm from the cube (note 86's funnels)",
+                          lambda raw: {**raw, "steps": 13500, "patch_pool": 24}),
     "steps13500_meanstd": ("`steps13500` with the action offsets normalized to unit std (`action_norm = \"mean_std\"`) "
                            "instead of the schema's min_max: the relative chunks' x offsets span -21..+23 cm, so min_max "
                            "makes a 1 cm miss 0.045 of the range and the gripper's flip 2, and the picks' open-loop "
