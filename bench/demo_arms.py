@@ -163,6 +163,12 @@ ARMS = {
                           "rows, ~2.8 cm a pixel at 24 x 24 and ~0.7 cm at 96, where a stack's tolerance is 2 cm and "
                           "the picks close 2.5-5 cm from the cube (note 86's funnels)",
                           lambda raw: {**raw, "steps": 13500, "patch_pool": 24}),
+    "steps13500_grid8": ("`steps13500` with an 8 x 8 grid of cells per camera, each still read at 6 x 6 pixels "
+                         "(`patch_grid = 8`: the frame at 48 x 48 as with `pool12`, 64 tokens per camera instead of "
+                         "16, each token's Linear as small as the shipped one's): note 88's `pool12` let the stack's "
+                         "cubes go 2.0 cm from the goal against 5.1 cm, but its four-times-wider Linear carried "
+                         "pick_place_bowl's choice worse to held-out layouts", lambda raw: {**raw, "steps": 13500,
+                                                                                              "patch_grid": 8}),
     "steps13500_meanstd": ("`steps13500` with the action offsets normalized to unit std (`action_norm = \"mean_std\"`) "
                            "instead of the schema's min_max: the relative chunks' x offsets span -21..+23 cm, so min_max "
                            "makes a 1 cm miss 0.045 of the range and the gripper's flip 2, and the picks' open-loop "

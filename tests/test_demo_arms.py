@@ -98,6 +98,7 @@ def test_the_arms_change_what_they_say(recorded, tmp_path):
     assert arm("steps13500_pool12") == {**arm("steps13500"), "patch_pool": 12}
     assert arm("steps13500_meanstd") == {**arm("steps13500"), "action_norm": "mean_std"}
     assert arm("steps13500_pool24") == {**arm("steps13500"), "patch_pool": 24}
+    assert arm("steps13500_grid8") == {**arm("steps13500"), "patch_grid": 8}
     # the pick tasks' shards (1, 2 and 4: one episode each) beside the whole robot data, the starts half kept
     picks = arm("picks")
     assert [(e["weight"], e.get("subset"), e.get("starts")) for e in picks["data"]] == \
